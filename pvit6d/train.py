@@ -82,7 +82,7 @@ def model_config(cfg: TrainConfig, num_objects: int) -> PViT6DConfig:
     return PViT6DConfig(
         variant=cfg.variant, num_objects=num_objects, scca=cfg.scca, z_mode=cfg.z_mode,
         allocentric=cfg.allocentric, input_size=cfg.input_size or VARIANTS[cfg.variant].img_size,
-        head_hidden=cfg.head_hidden, drop_path_rate=cfg.drop_path_rate,
+        head_hidden=cfg.head_hidden, drop_path_rate=cfg.drop_path_rate, abs_pos=cfg.abs_pos,
     )
 
 

@@ -43,6 +43,7 @@ class TrainConfig:
     input_size: int = 0  # 0: the variant's image size
     head_hidden: int = 256
     drop_path_rate: float = 0.1
+    abs_pos: bool = False  # learned absolute position embedding of the patch tokens (from scratch)
     init_weights: str = ""  # optional local MViTv2 ImageNet checkpoint (timm or facebookresearch layout)
     # optimisation (the paper's recipe)
     epochs: int = 150

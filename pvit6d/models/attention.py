@@ -84,7 +84,7 @@ def decomposed_rel_pos_bias(
     terms = torch.cat([rel_h, rel_w], dim=-1).reshape(b, heads, qh * qw, kh + kw)
     if n:
         terms = F.pad(terms, (0, 0, n, 0))
-    return (terms @ expander.to(terms.dtype))[..., : n + kh * kw]
+    return (terms @ expander.to(device=terms.device, dtype=terms.dtype))[..., : n + kh * kw]
 
 
 class PoolingAttention(nn.Module):

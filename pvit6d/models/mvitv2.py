@@ -52,6 +52,7 @@ class MViTv2Config:
     kv_stride: int = 4  # key/value-pooling stride at stage 0 (adaptive: / q_stride per stage)
     residual_pooling: bool = True
     rel_pos: bool = True  # decomposed relative positions
+    abs_pos: bool = False  # learned absolute position embedding of the patch tokens (MViTv1 style; timm use_abs_pos)
     expand_attn: bool = True  # True: stage-start attention widens (s, b); False: a stage's last MLP does (l)
     norm_eps: float = 1e-6
     drop_path: float = 0.0  # stochastic-depth rate of the last block (linear from 0)
@@ -333,6 +334,9 @@ class MViTv2(nn.Module):
             cfg.in_chans, cfg.embed_dim, cfg.patch_kernel, cfg.patch_stride, cfg.patch_padding
         )
         self.feat_size = (cfg.img_size // cfg.patch_stride,) * 2  # patch map entering stage 0
+        # Patch tokens only: prefix tokens carry their own (learned) embeddings.
+        num_patches = self.feat_size[0] * self.feat_size[1]
+        self.pos_embed = nn.Parameter(torch.zeros(1, num_patches, cfg.embed_dim)) if cfg.abs_pos else None
 
         total = sum(cfg.depths)
         rates = [cfg.drop_path * i / max(total - 1, 1) for i in range(total)]
@@ -360,6 +364,8 @@ class MViTv2(nn.Module):
         self.out_size = (size, size)
         self.norm = nn.LayerNorm(dim, eps=cfg.norm_eps)
         self.apply(_init_weights)
+        if self.pos_embed is not None:
+            nn.init.trunc_normal_(self.pos_embed, std=0.02)
         for module in self.modules():
             if isinstance(module, (AttnSCCA, ConvSCCA)):
                 module.reset_parameters()  # identity at init (see scca.py)
@@ -385,6 +391,8 @@ class MViTv2(nn.Module):
                 f"images must be (B, {cfg.in_chans}, {cfg.img_size}, {cfg.img_size}), got {tuple(images.shape)}"
             )
         x, size = self.patch_embed(images)
+        if self.pos_embed is not None:
+            x = x + self.pos_embed
         n = self.num_prefix_tokens
         if n:
             x = torch.cat([self._check_prefix(prefix_tokens, x), x], dim=1)

@@ -44,6 +44,7 @@ class PViT6DConfig:
     input_size: int = 224
     head_hidden: int = 256
     drop_path_rate: float = 0.1
+    abs_pos: bool = False  # absolute position embedding of the patch tokens (for training from scratch)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -93,6 +94,7 @@ class PViT6D(nn.Module):
             scca=config.scca,
             img_size=config.input_size,
             drop_path=config.drop_path_rate,
+            abs_pos=config.abs_pos,
         )
         dim_in, dim = self.backbone.embed_dim, self.backbone.num_features
         self.rot_embed = nn.Embedding(config.num_objects, dim_in)

@@ -35,6 +35,14 @@ def test_round_trip_gives_identical_outputs(tmp_path, registry):
     assert load_checkpoint(folder / "model.json").config == model.config
 
 
+def test_abs_pos_round_trips(tmp_path, registry):
+    torch.manual_seed(0)
+    model = create_model("xxs", len(registry), abs_pos=True).eval()
+    ckpt = load_checkpoint(save_checkpoint(tmp_path / "ckpt", model, registry.to_metadata()))
+    assert ckpt.config.abs_pos and ckpt.model.backbone.pos_embed is not None
+    assert torch.equal(ckpt.model.backbone.pos_embed, model.backbone.pos_embed)
+
+
 def test_checksum_mismatch_is_refused(tmp_path, registry):
     folder = save_checkpoint(tmp_path / "ckpt", create_model("xxs", len(registry)), registry.to_metadata())
     weights = folder / "model.safetensors"

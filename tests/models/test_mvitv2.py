@@ -222,6 +222,21 @@ def test_gradients_reach_the_prefix_tokens_and_all_parameters():
         assert param.grad is not None and param.grad.abs().sum() > 0, name
 
 
+def test_abs_pos_embeds_patch_positions_and_is_trained():
+    plain, embedded = _small(num_prefix_tokens=1), _small(num_prefix_tokens=1, abs_pos=True)
+    assert plain.pos_embed is None
+    assert embedded.pos_embed.shape == (1, 16 * 16, embedded.embed_dim)  # 64 px / stride 4, patches only
+    assert n_params(embedded) - n_params(plain) == 16 * 16 * embedded.embed_dim
+    images, prefix = torch.randn(2, 3, 64, 64), torch.randn(1, 32)
+    before = embedded.forward_features(images, prefix)
+    with torch.no_grad():
+        embedded.pos_embed[0, 5] += 1.0  # one patch position only
+    after = embedded.forward_features(images, prefix)
+    assert not torch.allclose(before[:, 0], after[:, 0])  # reaches the prefix token
+    embedded.train().forward_features(images, prefix).square().mean().backward()
+    assert embedded.pos_embed.grad.abs().sum() > 0
+
+
 def test_grad_checkpointing_gives_the_same_gradients():
     grads = []
     for enable in (False, True):
