@@ -47,6 +47,12 @@ class _Queued:
     enqueued_at: float
     live: bool = True  # False once taken into a batch, expired or cancelled
 
+    @property
+    def waiting(self) -> bool:
+        """Still to be batched: live and its future unresolved. A future cancelled or expired just now
+        is done before its done-callback (_on_done, scheduled by the loop) marks the entry not live."""
+        return self.live and not self.future.done()
+
 
 @dataclass(eq=False)
 class Reservation:
@@ -178,7 +184,7 @@ class Batcher:
             await self._task
 
     def _oldest(self) -> _Queued | None:
-        while self._queue and not self._queue[0].live:
+        while self._queue and not self._queue[0].waiting:
             self._queue.popleft()
         return self._queue[0] if self._queue else None
 
@@ -207,7 +213,7 @@ class Batcher:
         batch: list[_Queued] = []
         while self._queue and len(batch) < self.max_batch_rois:
             entry = self._queue.popleft()
-            if not entry.live:
+            if not entry.waiting:  # resolved (cancelled, expired): its _on_done does the accounting
                 continue
             if entry.deadline is not None and entry.deadline <= now:
                 entry.future.set_exception(deadline_exceeded())  # _on_done counts it and frees its slot

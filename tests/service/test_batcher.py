@@ -155,6 +155,33 @@ def test_cancelled_rois_leave_the_queue_and_never_reach_the_device():
     asyncio.run(main())
 
 
+def test_a_roi_cancelled_just_before_its_batch_is_taken_is_skipped():
+    """Regression (found by the batcher state machine): a future cancelled in the same loop step in
+    which the batch is taken is done before its done-callback marks it; taking it crashed the batching
+    task (expired deadline) or sent it to the model anyway."""
+    async def main() -> None:
+        stub = StubEstimator()
+        stub.gate = threading.Event()
+        async with Rig(stub, max_batch_rois=8, max_wait_ms=0, max_queue_rois=16) as rig:
+            first = rig.submit(rois(1, "first"))
+            while not stub.batches:
+                await asyncio.sleep(0.005)
+            expired = rig.submit(rois(2, "expired"), deadline=time.monotonic() - 1)
+            plain = rig.submit(rois(2, "plain"))
+            for f in expired + plain:
+                f.cancel()
+            assert rig.batcher._take() == []  # same loop step: the done-callbacks have not run yet
+            await asyncio.sleep(0)
+            kept = rig.submit(rois(1, "kept"))
+            stub.gate.set()
+            await asyncio.gather(*first)
+            assert (await asyncio.gather(*kept))[0].estimate.detection == 0
+            await asyncio.sleep(0.05)
+            assert [r.tag for r in stub.seen] == ["first", "kept"]
+            assert rig.batcher.load == 0 and rig.batcher.cancelled == 4
+    asyncio.run(main())
+
+
 def test_an_exception_fails_only_its_batch_and_the_worker_goes_on():
     async def main() -> None:
         stub = StubEstimator()
