@@ -20,7 +20,11 @@ this machine is shared, and interleaving exposes ours and timm to the same load.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import os
+import platform
+import sys
 import time
 from collections.abc import Callable
 from functools import partial
@@ -29,35 +33,35 @@ from typing import Any
 
 import torch
 
-from pvit6d.models.mvitv2 import VARIANTS, build_backbone
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # `python bench/model.py` from anywhere
+    sys.path.insert(0, str(REPO))
 
+from bench.md_section import replace_section  # noqa: E402
+from pvit6d.models.mvitv2 import VARIANTS  # noqa: E402
+from pvit6d.models.pvit6d import create_model  # noqa: E402
+
+MODEL_BEGIN, MODEL_END = "<!-- model-bench:begin -->", "<!-- model-bench:end -->"
+PAPER_PARAMS_M = {"s": 31.8, "b": 52.2, "l": 213.6}  # PViT-6D paper, Table 1
+TARGETS = {"fp32": 1.0, "bf16": 1.5}  # ours / timm at batch 8 (issue: PViT-6D-s vs mvitv2_small)
 TIMM_NAMES = {"s": "mvitv2_small", "b": "mvitv2_base", "l": "mvitv2_large", "t": "mvitv2_tiny"}
 NUM_PREFIX = 3
 NUM_OBJECTS = 8
 
 
 def make_ours(variant: str, img_size: int | None = None) -> tuple[torch.nn.Module, Callable, str]:
-    """The whole PViT-6D network if pvit6d.models.pvit6d exists, else the backbone with 3 prefix tokens.
+    """The whole PViT-6D network (backbone, 3 pose tokens, SCIT, heads) with random weights.
 
     Returns (module, forward(images) -> output tensor(s), description).
     """
     size = img_size or VARIANTS[variant].img_size
-    try:
-        from pvit6d.models.pvit6d import create_model
-    except ImportError:
-        create_model = None
-    if create_model is not None:
-        model = create_model(variant, NUM_OBJECTS, input_size=size)
+    model = create_model(variant, NUM_OBJECTS, input_size=size)
 
-        def forward(images: torch.Tensor) -> Any:
-            obj = torch.arange(images.shape[0], device=images.device) % NUM_OBJECTS
-            return model(images, obj)
+    def forward(images: torch.Tensor) -> Any:
+        obj = torch.arange(images.shape[0], device=images.device) % NUM_OBJECTS
+        return model(images, obj)
 
-        return model, forward, "PViT-6D (backbone + 3 tokens + heads)"
-    backbone = build_backbone(variant, num_prefix_tokens=NUM_PREFIX, img_size=size)
-    prefix = torch.nn.Parameter(torch.zeros(NUM_PREFIX, backbone.embed_dim))
-    backbone.register_parameter("bench_prefix", prefix)
-    return backbone, lambda images: backbone(images, backbone.bench_prefix), "backbone + 3 prefix tokens"
+    return model, forward, "PViT-6D (backbone + 3 tokens + heads)"
 
 
 def synchronize(device: torch.device) -> None:
@@ -201,6 +205,43 @@ def bench_training(args: argparse.Namespace, device: torch.device) -> list[dict[
     return rows
 
 
+def markdown(result: dict[str, Any], flags: str) -> str:
+    """The BENCHMARKS.md section: machine, parameters, GFLOPs, the race against timm, training speed."""
+    cpu = platform.processor() or platform.machine()
+    lines = ["## Model benchmark (`bench/model.py`)", "",
+             f"Regenerate with `python bench/model.py {flags}`. Run of "
+             f"{datetime.datetime.now(datetime.timezone.utc).isoformat(timespec='seconds')} on "
+             f"{os.cpu_count()} cores ({cpu}), device {result['device']}, {result['threads']} torch thread(s), "
+             f"torch {result['torch']}; load average {os.getloadavg()[0]:.2f} at the end. Ours is the whole "
+             "PViT-6D network (backbone, 3 pose tokens, SCIT, heads) with random weights; timm's is its "
+             "mvitv2 of the same size with its classifier. Best of interleaved runs."]
+    rows = result.get("inference", [])
+    for variant in dict.fromkeys(r["variant"] for r in rows):
+        vr = [r for r in rows if r["variant"] == variant]
+        r0 = vr[0]
+        paper = PAPER_PARAMS_M.get(variant)
+        lines += ["", f"### {variant}: parameters and speed against timm `{TIMM_NAMES[variant]}`", "",
+                  f"Parameters: ours {r0['params_ours_M']:.2f} M (backbone {r0['params_backbone_M']:.2f} M), "
+                  f"timm {r0['params_timm_M']:.2f} M ({r0['params_timm_no_head_M']:.2f} M without its head)"
+                  + (f", paper {paper} M ({(r0['params_ours_M'] / paper - 1) * 100:+.1f} %)" if paper else "")
+                  + f". GFLOPs per RoI (multiply and add counted apart): ours {r0['gflops_ours']:.2f}, "
+                  f"timm {r0['gflops_timm']:.2f}.", "",
+                  "| batch | dtype | ours RoIs/s | timm RoIs/s | ours / timm | target |", "|---|---|---|---|---|---|"]
+        for r in vr:
+            target = TARGETS[r["dtype"]] if (variant == "s" and r["batch"] == 8) else None
+            met = "" if target is None else f">= {target} ({'met' if r['ratio'] >= target else '**missed**'})"
+            lines.append(f"| {r['batch']} | {r['dtype']} | {r['ours_rois_s']:.1f} | {r['timm_rois_s']:.1f} | "
+                         f"{r['ratio']:.2f} | {met} |")
+        lines += ["", "bf16: ours cast to bf16, timm under bf16 autocast (its own recipe)."]
+    train = result.get("training", [])
+    if train:
+        lines += ["", f"### Training speed (fwd + bwd + AdamW, batch {train[0]['batch']}, bf16 autocast)", "",
+                  "| variant | input | params M | RoIs/s | RoIs per hour |", "|---|---|---|---|---|"]
+        lines += [f"| {r['variant']} | {r['input']} | {r['params_M']:.2f} | {r['train_rois_s']:.1f} | "
+                  f"{r['train_rois_s'] * 3600:.0f} |" for r in train]
+    return "\n".join(lines) + "\n"
+
+
 def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true", help="tiny run (t, batch 1)")
@@ -216,6 +257,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads (default: torch's)")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--json", type=Path, default=None, help="also write all rows as JSON here")
+    parser.add_argument("--write-md", type=Path, default=None, metavar="BENCHMARKS.md",
+                        help="replace the model section of this Markdown file with the figures")
     args = parser.parse_args(argv)
     if args.quick:
         args.variants, args.batches, args.repeats = "t", "1", 1
@@ -246,6 +289,9 @@ def main(argv: list[str] | None = None) -> int:
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
         print(f"\nwrote {args.json}")
+    if args.write_md:
+        replace_section(args.write_md, MODEL_BEGIN, MODEL_END, markdown(result, " ".join(argv or sys.argv[1:])))
+        print(f"wrote the model section of {args.write_md}")
     return 0
 
 

@@ -443,10 +443,15 @@ def test_rel_pos_tables_resize_to_another_input_size():
         load_pretrained(build_backbone("s", img_size=64), ref.state_dict())
 
 
-def test_bench_quick_runs():
+def test_bench_quick_runs_and_writes_its_section(tmp_path):
+    md = tmp_path / "BENCHMARKS.md"
+    md.write_text("# Benchmarks\n\n<!-- model-bench:begin -->\nold\n<!-- model-bench:end -->\n\nnotes\n")
     result = subprocess.run(
-        [sys.executable, str(REPO / "bench" / "model.py"), "--quick"],
-        capture_output=True, text=True, timeout=300, cwd=REPO,
+        [sys.executable, str(REPO / "bench" / "model.py"), "--quick", "--write-md", str(md)],
+        capture_output=True, text=True, timeout=300, cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-2000:]
     assert "ratio" in result.stdout and "RoIs/s" in result.stdout
+    text = md.read_text()
+    assert "old" not in text and text.endswith("notes\n")
+    assert "| 1 | fp32 |" in text and "| 1 | bf16 |" in text and "| xxs | 128 |" in text

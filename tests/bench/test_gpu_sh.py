@@ -1,0 +1,41 @@
+"""bench/gpu.sh in its reduced CPU mode (what CI can run): every step runs and every figure lands as
+JSON in $OUT, with the card's name (here: none), the model figures and the service benchmark's."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.slow
+def test_gpu_sh_runs_in_its_reduced_cpu_mode_and_writes_every_figure(tmp_path):
+    out = tmp_path / "bench-out"
+    env = {**os.environ, "OUT": str(out), "PVIT6D_BENCH_CPU": "1"}
+    t0 = time.monotonic()
+    proc = subprocess.run(["bash", str(REPO / "bench" / "gpu.sh")], cwd=tmp_path, env=env, capture_output=True,
+                          text=True, timeout=600)
+    seconds = time.monotonic() - t0
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    card = json.loads((out / "card.json").read_text())
+    assert card["mode"] == "cpu" and card["card"] == "none (CPU reduced mode)" and card["cores"] >= 1
+    model = json.loads((out / "model.json").read_text())
+    assert model["device"] == "cpu" and {r["dtype"] for r in model["inference"]} == {"fp32", "bf16"}
+    assert all(r["ours_rois_s"] > 0 for r in model["inference"])
+    service = json.loads((out / "service.json").read_text())
+    assert service["machine"]["device"] == "cpu"
+    assert set(service["capacity"]) == {"service_rest", "service_grpc", "litserve"}
+    assert all(v > 0 for v in service["capacity"].values()) and service["ceiling_rois_per_s"] > 0
+    assert {"service_rest_vs_engine", "service_rest_vs_litserve", "service_rest_batching_on_vs_off",
+            "p99_service_rest_over_litserve"} <= set(service["ratios"])
+    assert len(service["load_avg_start"]) == 3 and len(service["load_avg_end"]) == 3
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["card"] == card["card"] and summary["model_rois_per_s"]
+    assert summary["service_capacity_rois_per_s"] == service["capacity"]
+    assert seconds < 480  # the GPU run must finish in under 8 minutes; the reduced one well within it
