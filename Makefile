@@ -9,14 +9,24 @@ APT_PACKAGES := libosmesa6 prometheus openssl
 SUDO := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 export PYOPENGL_PLATFORM ?= osmesa
 
-.PHONY: serve test test-fast lint system-deps venv clean
+.PHONY: serve test test-reliability reliability-md test-fast lint system-deps venv clean
 
 serve: $(STAMP)
 	$(VENV)/bin/pvit6d serve
 
+# The default run: everything but the reliability suite (about 6 minutes on 2 cores).
 test: system-deps $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not reliability"
+
+# The reliability suite (tests/reliability, about 6 minutes on 2 cores; .ci/run runs it after `make
+# test`); then RELIABILITY.md is rendered from the figures it recorded.
+test-reliability: system-deps $(STAMP)
+	$(PY) -m pytest -q -m reliability tests/reliability
+	$(PY) -m tests.reliability.figures
+
+reliability-md: $(STAMP)
+	$(PY) -m tests.reliability.figures --write RELIABILITY.md
 
 # Everything but the slow and reliability suites (for a quick local check).
 test-fast: $(STAMP)
