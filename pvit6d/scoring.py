@@ -30,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from pvit6d.data.bop import TARGETS_BOP19, BopScene, Target, load_scene, load_targets
-from pvit6d.data.results import PoseEstimate, read_results_csv
+from pvit6d.data.results import ResultRow, read_results_csv
 from pvit6d.metrics import (
     RECALL_DIAMETER_FRACTION,
     add_or_adds_error,
@@ -156,20 +156,20 @@ def _target_gt_indices(target: Target, scene: BopScene) -> list[int]:
     return gts
 
 
-def _as_estimates(estimates: Sequence[PoseEstimate | Mapping[str, Any]]) -> list[PoseEstimate]:
+def _as_estimates(estimates: Sequence[ResultRow | Mapping[str, Any]]) -> list[ResultRow]:
     return [
-        e if isinstance(e, PoseEstimate) else PoseEstimate.from_mapping(e, f"estimate {k}")
+        e if isinstance(e, ResultRow) else ResultRow.from_mapping(e, f"estimate {k}")
         for k, e in enumerate(estimates)
     ]
 
 
 def score_estimates(
-    estimates: Sequence[PoseEstimate | Mapping[str, Any]],
+    estimates: Sequence[ResultRow | Mapping[str, Any]],
     targets: Sequence[Target],
     scenes: Mapping[int, BopScene],
     registry: ObjectRegistry,
 ) -> Report:
-    """Score in-memory estimates (PoseEstimate or dicts with scene_id, im_id, obj_id, score, R, t).
+    """Score in-memory estimates (ResultRow or dicts with scene_id, im_id, obj_id, score, R, t).
 
     scenes: {scene_id: BopScene} holding the GT of every target image; registry: objects with
     `vertices` loaded (ObjectRegistry.from_models_dir). Returns the Report with per-target results.
@@ -251,7 +251,7 @@ def _target_results(
     target: Target,
     gts: list[int],
     top: list[int],
-    ests: list[PoseEstimate],
+    ests: list[ResultRow],
     errors: np.ndarray,
     threshold: float,
 ) -> list[TargetResult]:
@@ -309,7 +309,7 @@ def load_ground_truth(
 
 def score_dataset(
     dataset_dir: Path | str,
-    estimates: Sequence[PoseEstimate | Mapping[str, Any]],
+    estimates: Sequence[ResultRow | Mapping[str, Any]],
     split: str = "test",
     targets_filename: str = TARGETS_BOP19,
 ) -> Report:

@@ -58,8 +58,9 @@ def check_rotation(R: Any, tolerance: float = ROTATION_TOLERANCE) -> np.ndarray:
 
 
 @dataclass(frozen=True, eq=False)
-class PoseEstimate:
-    """One pose estimate: x_cam = R x_model + t; R (3, 3), t (3,) mm; time s per image (-1 unknown)."""
+class ResultRow:
+    """One row of a BOP19 results CSV (a pose estimate): x_cam = R x_model + t; R (3, 3), t (3,) mm; time s
+    per image (-1 unknown). (The service's per-detection answer is pvit6d.inference.PoseEstimate.)"""
 
     scene_id: int
     im_id: int
@@ -70,7 +71,7 @@ class PoseEstimate:
     time: float = UNKNOWN_TIME
 
     @classmethod
-    def from_mapping(cls, m: Mapping[str, Any], where: str = "estimate") -> PoseEstimate:
+    def from_mapping(cls, m: Mapping[str, Any], where: str = "estimate") -> ResultRow:
         """From a dict with scene_id, im_id, obj_id, score, R (3x3 or 9), t (3 mm), optional time."""
         try:
             R = np.asarray(m["R"], dtype=np.float64).reshape(3, 3)
@@ -106,7 +107,7 @@ class PoseEstimate:
             raise ValueError(f"{where}: time must be >= 0 s or -1 (unknown), got {self.time}")
 
 
-def _check_times(estimates: Iterable[tuple[int, PoseEstimate]], line_numbers: bool) -> None:
+def _check_times(estimates: Iterable[tuple[int, ResultRow]], line_numbers: bool) -> None:
     times: dict[tuple[int, int], tuple[float, int]] = {}
     for n, e in estimates:
         key = (e.scene_id, e.im_id)
@@ -122,10 +123,10 @@ def _check_times(estimates: Iterable[tuple[int, PoseEstimate]], line_numbers: bo
         times.setdefault(key, (e.time, n))
 
 
-def format_results_csv(estimates: Iterable[PoseEstimate | Mapping[str, Any]]) -> str:
+def format_results_csv(estimates: Iterable[ResultRow | Mapping[str, Any]]) -> str:
     """The CSV text (header + one line per estimate; floats written with full precision)."""
     ests = [
-        e if isinstance(e, PoseEstimate) else PoseEstimate.from_mapping(e, f"estimate {k}")
+        e if isinstance(e, ResultRow) else ResultRow.from_mapping(e, f"estimate {k}")
         for k, e in enumerate(estimates)
     ]
     for k, e in enumerate(ests):
@@ -140,7 +141,7 @@ def format_results_csv(estimates: Iterable[PoseEstimate | Mapping[str, Any]]) ->
     return "\n".join(lines) + "\n"
 
 
-def write_results_csv(path: Path | str, estimates: Iterable[PoseEstimate | Mapping[str, Any]]) -> Path:
+def write_results_csv(path: Path | str, estimates: Iterable[ResultRow | Mapping[str, Any]]) -> Path:
     """Write a BOP19 results CSV (validates first; raises if an image has two different times)."""
     path = Path(path)
     text = format_results_csv(estimates)
@@ -180,8 +181,8 @@ def _parse_floats(text: str, count: int, n: int, field: str) -> np.ndarray:
     return values
 
 
-def parse_results_line(line: str, n: int) -> PoseEstimate:
-    """One data line (1-based line number n for messages) -> PoseEstimate."""
+def parse_results_line(line: str, n: int) -> ResultRow:
+    """One data line (1-based line number n for messages) -> ResultRow."""
     parts = line.split(",")
     if len(parts) != len(FIELDS):
         if len(parts) < len(FIELDS):
@@ -209,10 +210,10 @@ def parse_results_line(line: str, n: int) -> PoseEstimate:
         raise ResultsFormatError(
             f"line {n}: field 'time' must be >= 0 s or -1 (unknown), got {time}", line=n, field="time"
         )
-    return PoseEstimate(scene_id, im_id, obj_id, score, R, t, time)
+    return ResultRow(scene_id, im_id, obj_id, score, R, t, time)
 
 
-def read_results_csv(path: Path | str) -> list[PoseEstimate]:
+def read_results_csv(path: Path | str) -> list[ResultRow]:
     """Read and validate a whole BOP19 results CSV; raises ResultsFormatError (line, field) on any fault."""
     path = Path(path)
     if not path.is_file():

@@ -11,7 +11,7 @@ from scipy.spatial.transform import Rotation
 from pvit6d.data.results import (
     HEADER,
     InvalidRotationError,
-    PoseEstimate,
+    ResultRow,
     ResultsFormatError,
     check_rotation,
     format_results_csv,
@@ -23,9 +23,9 @@ R0 = "1 0 0 0 1 0 0 0 1"
 GOOD = f"2,3,5,0.5,{R0},1 2 1000,0.25"
 
 
-def _estimate(seed: int, scene_id=1, im_id=0, obj_id=1, time=-1.0) -> PoseEstimate:
+def _estimate(seed: int, scene_id=1, im_id=0, obj_id=1, time=-1.0) -> ResultRow:
     rng = np.random.default_rng(seed)
-    return PoseEstimate(
+    return ResultRow(
         scene_id,
         im_id,
         obj_id,
