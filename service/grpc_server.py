@@ -40,8 +40,14 @@ LIVENESS_SERVICE = "liveness"
 
 
 def server_options(settings: ServiceSettings) -> list[tuple[str, Any]]:
-    """Channel arguments: message sizes and keepalive that accept robot clients' pings."""
-    return [
+    """Channel arguments: message sizes, keepalive that accepts robot clients' pings, and the connection
+    age after which clients are told (GOAWAY) to reconnect, so that long-lived connections rebalance
+    when replicas are added."""
+    age = [] if settings.grpc_max_connection_age_s <= 0 else [
+        ("grpc.max_connection_age_ms", int(settings.grpc_max_connection_age_s * 1000)),
+        ("grpc.max_connection_age_grace_ms", int(settings.grpc_max_connection_age_grace_s * 1000)),
+    ]
+    return age + [
         ("grpc.max_receive_message_length", settings.grpc_max_message_bytes),
         ("grpc.max_send_message_length", settings.grpc_max_message_bytes),
         ("grpc.keepalive_time_ms", int(settings.grpc_keepalive_time_s * 1000)),

@@ -82,6 +82,11 @@ class ServiceSettings(BaseSettings):
     grpc_min_ping_interval_s: float = Field(0.5, ge=0.0, description="clients may ping this often, also "
                                             "without active calls (gRPC clients ping at most every 1 s; "
                                             "gRPC's own default is 5 min)")
+    grpc_max_connection_age_s: float = Field(0.0, ge=0.0, description="close a client connection (HTTP/2 "
+                                             "GOAWAY) after this long, so that clients reconnect and spread "
+                                             "over new replicas; 0: never")
+    grpc_max_connection_age_grace_s: float = Field(30.0, ge=0.0, description="calls still running when a "
+                                                   "connection reaches its age get this long to finish")
     grpc_max_stream_frames_in_flight: int = Field(8, ge=1, le=1024, description="frames of one StreamPoses "
                                                   "call processed at the same time")
 

@@ -25,5 +25,8 @@ data:
   PVIT6D_WATCHDOG_S: "60"
   PVIT6D_MIN_CONFIDENCE: "0"
   PVIT6D_DRAIN_TIMEOUT_S: "30"
+  # gRPC clients reconnect every 5 min (GOAWAY), so that their connections spread over new replicas.
+  PVIT6D_GRPC_MAX_CONNECTION_AGE_S: "300"
+  PVIT6D_GRPC_MAX_CONNECTION_AGE_GRACE_S: "30"
   PVIT6D_LOG_LEVEL: "info"
   PVIT6D_ACCESS_LOG: "false"

@@ -15,8 +15,11 @@ import pytest
 
 from pvit6d.client import GrpcPoseClient, HttpPoseClient, PoseServiceError
 from pvit6d.inference import Detection, PoseEstimator
+from service.grpc_server import server_options
 from service.rest_schemas import ObjectsResponse, PosesResponse
 from tests.service import images
+from tests.service.conftest import server_settings
+from tests.service.server_thread import ServerThread
 
 DETECTIONS = [
     {"obj_id": 1, "bbox": [40.0, 50.0, 60.0, 40.0], "score": 0.9},
@@ -239,3 +242,25 @@ def test_a_robot_client_that_pings_every_second_keeps_its_connection(server):
     assert call(b"", timeout=10) is not None
     channel.close()
     assert states[states.index("READY"):] == ["READY"], states
+
+
+def test_connections_past_their_max_age_are_told_to_reconnect_and_calls_go_on(checkpoint_dir):
+    """PVIT6D_GRPC_MAX_CONNECTION_AGE_S: the server ends old connections with GOAWAY (so that clients
+    spread over replicas added since); a client's channel reconnects by itself and its calls go on."""
+    settings = server_settings(checkpoint_dir, grpc_max_connection_age_s=1.0, grpc_max_connection_age_grace_s=0.5)
+    assert ("grpc.max_connection_age_ms", 1000) in server_options(settings)
+    assert not any(k.startswith("grpc.max_connection_age") for k, _ in server_options(server_settings(checkpoint_dir)))
+    srv = ServerThread(settings).start()
+    try:
+        channel = grpc.insecure_channel(srv.grpc_target)
+        states: list[str] = []
+        channel.subscribe(lambda s: states.append(s.name))
+        call = channel.unary_unary("/pvit6d.v1.PoseEstimation/ListObjects")
+        assert call(b"", timeout=10) is not None
+        time.sleep(3.0)  # past age + grace
+        assert call(b"", timeout=10) is not None
+        channel.close()
+    finally:
+        srv.stop()
+    first_ready = states.index("READY")
+    assert "READY" in states[first_ready + 1:] and len(states[first_ready:]) > 1, states  # dropped, then reconnected
