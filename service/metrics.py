@@ -25,6 +25,11 @@ OUTCOMES = ("ok", "cancelled", *(k.value for k in ErrorKind))
 POSE_OUTCOMES = ("accepted", "below_threshold")
 
 
+# The error codes of a bad day (error table in service/errors.py), whose series exist from the start.
+PRECREATED_REJECTION_CODES = ("overloaded", "deadline_exceeded", "not_ready", "shutting_down", "engine_hung",
+                              "inference_failed", "inference_timeout", "unauthenticated", "body_too_large")
+
+
 class ServiceMetrics:
     """All metrics of the service; `render()` is the /metrics body."""
 
@@ -81,6 +86,8 @@ class ServiceMetrics:
             self.batch_failures.labels(reason)
         for reason in ("unknown_object", "box_outside_image"):
             self.detections_rejected.labels(reason)
+        for code in PRECREATED_REJECTION_CODES:  # so that rate() sees their first increment
+            self.requests_rejected.labels(code)
         self.live.set(1)
 
     def set_model(self, info: dict[str, Any], obj_ids: Iterable[int]) -> None:

@@ -203,6 +203,8 @@ def test_metrics_are_present_and_promtool_clean(server, image_bytes):
     assert value('pvit6d_request_duration_seconds_count{outcome="ok",transport="rest"}') >= 1
     assert value('pvit6d_request_duration_seconds_count{outcome="ok",transport="grpc"}') >= 1
     assert value('pvit6d_requests_rejected_total{reason="unsupported_image_format"}') >= 1
+    for code in ("overloaded", "deadline_exceeded", "not_ready", "inference_failed"):  # exist before any
+        assert f'pvit6d_requests_rejected_total{{reason="{code}"}} ' in text, code
     for stage in ("decode", "preprocess", "queue", "inference", "postprocess"):
         assert value(f'pvit6d_stage_duration_seconds_count{{stage="{stage}"}}') >= 2
     buckets = {line.split('le="')[1].split('"')[0] for line in lines
