@@ -6,8 +6,8 @@ batch 1, 8, 32 in fp32 and bf16 for ours and timm's mvitv2_small / mvitv2_base, 
   ours bf16   : the model cast to bf16 (module.to(torch.bfloat16), bf16 input)
   ours autocast: fp32 model under torch.autocast(bfloat16)
   timm fp32 / timm bf16 (= torch.autocast(bfloat16), timm's own recipe)
-Training (CPU candidates): fwd + bwd + AdamW step, batch 32, bf16 autocast, 3 prefix tokens, at
-input 128 / 160 / 224, to choose the default model variant.
+Training (the CPU variants, default xxs and xs at 128 px): fwd + bwd + AdamW step, batch 32, in fp32
+and under bf16 autocast: the speed of the bundled model's training recipe.
 
 Timings are the best of --repeats runs, contenders interleaved run by run, after one warm-up:
 this machine is shared, and interleaving exposes ours and timm to the same load.
@@ -171,8 +171,9 @@ def inference_rows(variant: str, args: argparse.Namespace, device: torch.device)
     return rows
 
 
-def training_row(variant: str, size: int, args: argparse.Namespace, device: torch.device) -> dict[str, Any]:
-    """RoIs/s of full training steps (fwd + bwd + AdamW) under bf16 autocast."""
+def training_row(variant: str, size: int, precision: str, args: argparse.Namespace,
+                 device: torch.device) -> dict[str, Any]:
+    """RoIs/s of full training steps (fwd + bwd + AdamW) in fp32 or under bf16 autocast."""
     torch.manual_seed(0)
     model, fn, _ = make_ours(variant, size)
     model = model.train().to(device)
@@ -181,27 +182,28 @@ def training_row(variant: str, size: int, args: argparse.Namespace, device: torc
 
     def step() -> None:
         opt.zero_grad(set_to_none=True)
-        with torch.autocast(device.type, dtype=torch.bfloat16):
+        with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
             out = fn(images)
         loss = sum(o.float().square().mean() for o in (out if isinstance(out, tuple) else (out,)))
         loss.backward()
         opt.step()
 
     t = race({"step": step}, args.train_repeats, device)["step"]
-    return {"variant": variant, "input": size, "batch": args.train_batch, "params_M": n_params(model),
-            "train_rois_s": args.train_batch / t}
+    return {"variant": variant, "input": size, "precision": precision, "batch": args.train_batch,
+            "params_M": n_params(model), "train_rois_s": args.train_batch / t}
 
 
 def bench_training(args: argparse.Namespace, device: torch.device) -> list[dict[str, Any]]:
     rows = []
-    print(f"\nTraining step (fwd + bwd + AdamW), batch {args.train_batch}, bf16 autocast, {NUM_PREFIX} prefix tokens")
-    print(f"  {'variant':>7} {'input':>5} {'params M':>8} {'RoIs/s':>8} {'RoIs/hour':>10}")
+    print(f"\nTraining step (fwd + bwd + AdamW), batch {args.train_batch}, {NUM_PREFIX} prefix tokens")
+    print(f"  {'variant':>7} {'input':>5} {'dtype':>5} {'params M':>8} {'RoIs/s':>8} {'RoIs/hour':>10}")
     for variant in args.train_variants:
         for size in args.train_sizes:
-            row = training_row(variant, size, args, device)
-            rows.append(row)
-            print(f"  {variant:>7} {size:>5} {row['params_M']:>8.2f} {row['train_rois_s']:>8.1f} "
-                  f"{row['train_rois_s'] * 3600:>10.0f}")
+            for precision in args.train_precisions:
+                row = training_row(variant, size, precision, args, device)
+                rows.append(row)
+                print(f"  {variant:>7} {size:>5} {precision:>5} {row['params_M']:>8.2f} {row['train_rois_s']:>8.1f} "
+                      f"{row['train_rois_s'] * 3600:>10.0f}")
     return rows
 
 
@@ -235,10 +237,10 @@ def markdown(result: dict[str, Any], flags: str) -> str:
         lines += ["", "bf16: ours cast to bf16, timm under bf16 autocast (its own recipe)."]
     train = result.get("training", [])
     if train:
-        lines += ["", f"### Training speed (fwd + bwd + AdamW, batch {train[0]['batch']}, bf16 autocast)", "",
-                  "| variant | input | params M | RoIs/s | RoIs per hour |", "|---|---|---|---|---|"]
-        lines += [f"| {r['variant']} | {r['input']} | {r['params_M']:.2f} | {r['train_rois_s']:.1f} | "
-                  f"{r['train_rois_s'] * 3600:.0f} |" for r in train]
+        lines += ["", f"### Training speed (fwd + bwd + AdamW, batch {train[0]['batch']}; bf16 = autocast)", "",
+                  "| variant | input | precision | params M | RoIs/s | RoIs per hour |", "|---|---|---|---|---|---|"]
+        lines += [f"| {r['variant']} | {r['input']} | {r['precision']} | {r['params_M']:.2f} | "
+                  f"{r['train_rois_s']:.1f} | {r['train_rois_s'] * 3600:.0f} |" for r in train]
     return "\n".join(lines) + "\n"
 
 
@@ -248,8 +250,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--variants", default="s,b", help="comma list for the inference table")
     parser.add_argument("--batches", default="1,8,32")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--train-variants", default="xxs,xs,t")
-    parser.add_argument("--train-sizes", default="128,160,224")
+    parser.add_argument("--train-variants", default="xxs,xs")
+    parser.add_argument("--train-sizes", default="128")
+    parser.add_argument("--train-precisions", default="fp32,bf16", help="fp32 and/or bf16 (autocast)")
     parser.add_argument("--train-batch", type=int, default=32)
     parser.add_argument("--train-repeats", type=int, default=2)
     parser.add_argument("--no-train", action="store_true", help="skip the training table")
@@ -267,6 +270,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.batches = [int(b) for b in args.batches.split(",")]
     args.train_variants = [v for v in args.train_variants.split(",") if v]
     args.train_sizes = [int(s) for s in args.train_sizes.split(",")]
+    args.train_precisions = [p for p in args.train_precisions.split(",") if p]
+    if set(args.train_precisions) - {"fp32", "bf16"}:
+        parser.error(f"--train-precisions takes fp32 and/or bf16, got {args.train_precisions}")
     unknown = [v for v in args.variants if v not in TIMM_NAMES] + [v for v in args.train_variants if v not in VARIANTS]
     if unknown:
         parser.error(f"unknown variant(s) {unknown}; inference needs one of {sorted(TIMM_NAMES)}, "

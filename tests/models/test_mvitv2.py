@@ -454,4 +454,4 @@ def test_bench_quick_runs_and_writes_its_section(tmp_path):
     assert "ratio" in result.stdout and "RoIs/s" in result.stdout
     text = md.read_text()
     assert "old" not in text and text.endswith("notes\n")
-    assert "| 1 | fp32 |" in text and "| 1 | bf16 |" in text and "| xxs | 128 |" in text
+    assert "| 1 | fp32 |" in text and "| 1 | bf16 |" in text and "| xxs | 128 | fp32 |" in text
