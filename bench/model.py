@@ -296,7 +296,10 @@ def main(argv: list[str] | None = None) -> int:
         args.json.write_text(json.dumps(result, indent=1))
         print(f"\nwrote {args.json}")
     if args.write_md:
-        replace_section(args.write_md, MODEL_BEGIN, MODEL_END, markdown(result, " ".join(argv or sys.argv[1:])))
+        flags = list(argv if argv is not None else sys.argv[1:])
+        if "--json" in flags:  # a local output path, not part of how the figures were made
+            del flags[flags.index("--json"):flags.index("--json") + 2]
+        replace_section(args.write_md, MODEL_BEGIN, MODEL_END, markdown(result, " ".join(flags)))
         print(f"wrote the model section of {args.write_md}")
     return 0
 

@@ -491,7 +491,8 @@ def markdown(result: dict[str, Any], plots: list[Path], md_dir: Path) -> str:
         f"Run of {result['started']} on {m['cores']} cores ({m['cpu']}"
         + (f", {m['gpu']}" if "gpu" in m else "") + f"), device {m['device']}, torch {m['torch']}; "
         f"load average {result['load_avg_start'][0]:.2f} at the start and {result['load_avg_end'][0]:.2f} at the "
-        "end (the machine is shared with other jobs: figures are noisy; rerun on a quiet machine for final figures).",
+        "end" + (" (other jobs were running: figures are noisy; rerun on a quiet machine for final figures)."
+                 if result["load_avg_start"][0] > 1.5 else " (the benchmark's own processes; no other jobs)."),
         "",
         f"Model: {result['model']}: variant {cfg['variant']}, input {cfg['input_size']} px, SCCA {cfg['scca']}, "
         f"{eng['precision']}, {eng['torch_threads']} torch thread(s). Service settings: max_batch_rois "
@@ -526,8 +527,10 @@ def markdown(result: dict[str, Any], plots: list[Path], md_dir: Path) -> str:
             "service >= 1.0x LitServe RoIs/s (REST)")
     if "p99_service_rest_over_litserve" in r:
         p = r["p99_at_70pct_ms"]
-        row(f"p99 at 70 % of capacity ({result['seventy_rois_per_s']:.0f} RoIs/s): service REST / LitServe",
-            f"{p['service_rest']:.0f} / {p['litserve']:.0f} ms = {r['p99_service_rest_over_litserve']:.2f}",
+        row(f"p99 at 70 % of capacity ({result['seventy_rois_per_s']:.0f} RoIs/s): service REST / LitServe, median "
+            "of the per-round ratios",
+            f"{r['p99_service_rest_over_litserve']:.2f} (medians of the p99s: {p['service_rest']:.0f} / "
+            f"{p['litserve']:.0f} ms)",
             "<= 1.0", "service p99 <= LitServe p99 at 70 % of capacity (REST)")
     row("batching on / off, REST", f"{r['service_rest_batching_on_vs_off']:.2f}", "> 1",
         "batching raises RoIs/s (REST)")
@@ -604,12 +607,20 @@ def markdown(result: dict[str, Any], plots: list[Path], md_dir: Path) -> str:
                   f"{s['max_batch_rois']}, while another process keeps a second core busy part of the time, no GIL "
                   "shared): " + ", ".join(f"{'idle' if k == 'quiet' else f'{float(k) * 100:.0f} % busy'}: "
                                           f"{v:.1f} RoIs/s ({v / q:.2f}x)" for k, v in probe.items())
-                  + ". On this machine work on one core slows the model on the other: whatever the service runs "
-                  "beside the engine (transports, decoding, cropping) costs engine throughput, even without "
-                  "sharing the GIL."]
+                  + ". " + interference_verdict(probe)]
     for p in plots:
         lines += ["", f"![{p.stem}]({os.path.relpath(p, md_dir)})"]
     return "\n".join(lines) + "\n"
+
+
+def interference_verdict(probe: dict[str, float]) -> str:
+    """What the busy-core probe of this run shows (a slowdown beyond 10 % or not)."""
+    worst = min(v for k, v in probe.items() if k != "quiet") / probe["quiet"]
+    if worst < 0.9:
+        return ("In this run work on one core slowed the model on the other: whatever the service runs beside "
+                "the engine (transports, decoding, cropping) costs engine throughput, even without sharing the GIL.")
+    return (f"In this run the probe showed no slowdown beyond 10 % (worst {worst:.2f}x; the idle figure itself "
+            "varies by that much from run to run), so it does not explain the gap to the engine alone here.")
 
 
 def write_md(path: Path, section: str) -> None:
