@@ -1,5 +1,6 @@
 """Training pipeline tests on a mini-dataset rendered by the project's own synth (OSMesa)."""
 
+import dataclasses
 import json
 import os
 import shutil
@@ -136,3 +137,12 @@ def test_two_process_torchrun_ranks_agree(mini_dataset, tmp_path):
     assert digests and len(digests[-1]) == 2
     assert digests[-1][0] == digests[-1][1]
     assert read_pointer(out, LATEST) is not None
+
+
+def test_the_shipped_configs_load_and_long_only_runs_longer():
+    configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
+    default = dataclasses.asdict(load_config(configs / "default.toml", []))
+    long = dataclasses.asdict(load_config(configs / "long.toml", []))
+    assert default["variant"] == "xs" and default["abs_pos"] is True
+    differing = {k for k in default if default[k] != long[k]}
+    assert differing == {"epochs", "out_dir", "name"} and long["epochs"] > default["epochs"]
