@@ -35,6 +35,7 @@ from tests.reliability.malformed_cases import multipart_body
 from tests.reliability.service_process import MIB, ServiceProcess
 from tests.service import images
 from tests.service.conftest import BODY_LIMIT
+from tests.service.raw_http import post_headers_only
 
 pytestmark = pytest.mark.reliability
 
@@ -135,17 +136,9 @@ def test_message_limit_edges_over_grpc(limits_server, figures):
 
 def declared_huge(port: int) -> tuple[float, str]:
     """Headers only, declaring 10 GiB: seconds to the answer, and the answer."""
-    with socket.create_connection(("127.0.0.1", port), timeout=10) as sock:
-        t0 = time.monotonic()
-        sock.sendall(b"POST /v1/poses HTTP/1.1\r\nHost: t\r\nContent-Type: application/json\r\n"
-                     b"Content-Length: 10737418240\r\n\r\n")
-        answer = b""
-        while b"}}" not in answer:
-            chunk = sock.recv(65536)
-            if not chunk:
-                break
-            answer += chunk
-        return time.monotonic() - t0, answer.decode("latin-1")
+    t0 = time.monotonic()
+    answer = post_headers_only(port, 10737418240)
+    return time.monotonic() - t0, answer
 
 
 def endless_chunked(port: int, limit_bytes: int = 1 << 30) -> tuple[int, str, bool]:

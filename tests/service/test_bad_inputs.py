@@ -6,7 +6,6 @@ from __future__ import annotations
 import base64
 import json
 import math
-import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
@@ -18,6 +17,7 @@ import pytest
 from pvit6d.grpc_stubs import load_contract
 from tests.service import images
 from tests.service.conftest import BODY_LIMIT
+from tests.service.raw_http import post_headers_only
 
 GOOD_DETS = [{"obj_id": 1, "bbox": [40.0, 50.0, 60.0, 40.0]}, {"obj_id": 2, "bbox": [150.0, 100.0, 50.0, 55.0]}]
 
@@ -272,16 +272,7 @@ def test_grpc_bad_input(estimate_raw, case):
 
 def test_a_huge_declared_body_is_refused_before_it_is_sent(server):
     """Only the headers go out: the 413 comes back without the server waiting for the body."""
-    with socket.create_connection(("127.0.0.1", server.app.http_port), timeout=10) as sock:
-        sock.sendall(b"POST /v1/poses HTTP/1.1\r\nHost: test\r\nContent-Type: application/json\r\n"
-                     b"Content-Length: 100000000000\r\n\r\n")
-        answer = b""
-        while b"}}" not in answer:
-            chunk = sock.recv(65536)
-            if not chunk:
-                break
-            answer += chunk
-    text = answer.decode("latin-1")
+    text = post_headers_only(server.app.http_port, 100000000000, host="test")
     assert text.startswith("HTTP/1.1 413") and '"code":"body_too_large"' in text, text
 
 
