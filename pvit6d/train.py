@@ -3,7 +3,9 @@
 Reads the training config (pvit6d/train_config.py), builds the object registry from the models
 folders, the RoI datasets from the BOP split folders, and trains with the paper's recipe: AdamW,
 linear warm-up then linear decay, gradient-norm clipping, early stopping on the validation ADD(-S)
-recall. bf16 autocast where the device supports it. Several processes via `torchrun`
+recall. bf16 autocast where the device supports it. A run starts from scratch, from MViTv2 ImageNet
+weights (`init_weights`) or from a PViT-6D checkpoint of the same network and objects (`init_checkpoint`:
+fine-tuning, or training on past a finished run with a new schedule). Several processes via `torchrun`
 (DistributedDataParallel; gloo on CPU, NCCL on GPU): the global batch is split across ranks.
 
 Run folder (OUT_DIR):
@@ -182,6 +184,28 @@ def _load_model_weights(model: PViT6D, folder: Path) -> None:
     model.load_state_dict(state, strict=True)
 
 
+def load_init_checkpoint(model: PViT6D, path: str, objects: list[dict[str, Any]]) -> None:
+    """Start every weight from a PViT-6D checkpoint folder (fine-tuning, or training on past a finished run).
+
+    The checkpoint must describe the same network (PViT6DConfig, drop_path_rate aside: it is a training
+    choice) and the same objects in the same class order; anything else is an error that names the difference.
+    """
+    from pvit6d.models.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    mine = {k: v for k, v in dataclasses.asdict(model.config).items() if k != "drop_path_rate"}
+    theirs = {k: v for k, v in dataclasses.asdict(ckpt.config).items() if k != "drop_path_rate"}
+    if mine != theirs:
+        diff = {k: (theirs.get(k), mine.get(k)) for k in mine if mine[k] != theirs.get(k)}
+        raise ValueError(f"init_checkpoint {path}: its network differs from this config's "
+                         f"(field: (checkpoint, config)) {diff}")
+    ids, wanted = [o["id"] for o in ckpt.objects], [o["id"] for o in objects]
+    if ids != wanted:
+        raise ValueError(f"init_checkpoint {path}: its objects {ids} are not this config's {wanted} (same ids, "
+                         "same order)")
+    model.load_state_dict(ckpt.model.state_dict(), strict=True)
+
+
 def load_init_weights(model: PViT6D, path: str) -> None:
     """Start the backbone from MViTv2 ImageNet weights in a local file (timm or facebookresearch layout)."""
     from pvit6d.models.foreign_keys import load_backbone_weights
@@ -293,8 +317,13 @@ def train(cfg: TrainConfig) -> Path:
             g["lr"] = base * lr_factor(state["step"], warmup_steps, total_steps)
         if rank == 0:
             print(f"resuming from {latest} (epoch {state['epoch']}, step {state['step']})", file=sys.stderr)
-    elif cfg.init_weights:
-        load_init_weights(model, cfg.init_weights)
+    else:
+        if cfg.init_checkpoint and cfg.init_weights:
+            raise ValueError("give init_checkpoint (a PViT-6D checkpoint) or init_weights (MViTv2 ImageNet), not both")
+        if cfg.init_checkpoint:
+            load_init_checkpoint(model, cfg.init_checkpoint, registry.to_metadata())
+        elif cfg.init_weights:
+            load_init_weights(model, cfg.init_weights)
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")

@@ -45,6 +45,7 @@ class TrainConfig:
     drop_path_rate: float = 0.1
     abs_pos: bool = False  # learned absolute position embedding of the patch tokens (from scratch)
     init_weights: str = ""  # optional local MViTv2 ImageNet checkpoint (timm or facebookresearch layout)
+    init_checkpoint: str = ""  # optional PViT-6D checkpoint folder to fine-tune from (same network, same objects)
     # optimisation (the paper's recipe)
     epochs: int = 150
     epoch_size: int = 0  # samples per epoch (0: every instance once)

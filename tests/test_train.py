@@ -92,6 +92,41 @@ def test_resume_continues_exactly(mini_dataset, tmp_path):
         assert torch.equal(a[k], b[k]), k
 
 
+def test_init_checkpoint_starts_from_its_weights(mini_dataset, tmp_path):
+    """A run with init_checkpoint starts from that checkpoint: with lr 0 it ends exactly on its weights."""
+    first = _config(mini_dataset, tmp_path / "first", epochs=1)
+    start = read_pointer(Path(train(first)).parent, LATEST)
+    again = _config(mini_dataset, tmp_path / "again", epochs=1, lr=0.0, init_checkpoint=str(start))
+    train(again)
+    a, b = _weights(start), _weights(read_pointer(tmp_path / "again", LATEST))
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    fresh = _config(mini_dataset, tmp_path / "fresh", epochs=1, lr=0.0)
+    c = _weights(read_pointer(Path(train(fresh)).parent, LATEST))
+    assert not all(torch.equal(a[k], c[k]) for k in a)  # without it, the run starts elsewhere
+
+
+@pytest.mark.parametrize("mismatch", ["network", "objects"])
+def test_init_checkpoint_of_another_model_is_refused(mini_dataset, tmp_path, mismatch):
+    start = read_pointer(Path(train(_config(mini_dataset, tmp_path / "first", epochs=1))).parent, LATEST)
+    if mismatch == "network":
+        cfg = _config(mini_dataset, tmp_path / "run", init_checkpoint=str(start), z_mode="sitp")
+        expected = "z_mode"
+    else:
+        models = tmp_path / "models"
+        shutil.copytree(mini_dataset / "demo_models", models)
+        info = json.loads((models / "models_info.json").read_text())
+        last = sorted(info, key=int)[-1]
+        info.pop(last)
+        (models / "models_info.json").write_text(json.dumps(info))
+        cfg = _config(mini_dataset, tmp_path / "run", init_checkpoint=str(start), models_dirs=[str(models)])
+        expected = "objects"
+    with pytest.raises(ValueError, match=expected):
+        train(cfg)
+    assert read_pointer(tmp_path / "run", LATEST) is None
+
+
 def test_unknown_config_keys_are_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown config keys"):
         load_config(None, ["--learning_rate=0.1"])
