@@ -291,12 +291,21 @@ def _progress(iterable: Any, total: int, enabled: bool, desc: str) -> Iterator[A
 
 def train(cfg: TrainConfig) -> Path:
     """Run (or resume) training; returns the folder of the best checkpoint."""
+    if cfg.init_checkpoint and cfg.init_weights:
+        raise ValueError("give init_checkpoint (a PViT-6D checkpoint) or init_weights (MViTv2 ImageNet), not both")
     rank, world, device = setup_distributed()
     out_dir = Path(cfg.out_dir)
     torch.manual_seed(cfg.seed)
     registry = build_registry(cfg)
+    objects_meta = registry.to_metadata()
     mcfg = model_config(cfg, len(registry))
     model = PViT6D(mcfg).to(device)
+    latest = read_pointer(out_dir)
+    if latest is None:  # a new run: its starting weights, checked before the datasets are indexed
+        if cfg.init_checkpoint:
+            load_init_checkpoint(model, cfg.init_checkpoint, objects_meta)
+        elif cfg.init_weights:
+            load_init_weights(model, cfg.init_weights)
     train_set, val_set = build_datasets(cfg, registry, mcfg.input_size)
     loss_fn = PoseLoss(registry, cfg.loss).to(device)
     dtype = resolve_dtype(device, cfg.precision)
@@ -308,7 +317,6 @@ def train(cfg: TrainConfig) -> Path:
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, total_steps))
 
     state = {"epoch": 0, "step": 0, "best_metric": -1.0, "best_epoch": -1, "bad_epochs": 0, "history": []}
-    latest = read_pointer(out_dir)
     if latest is not None:
         _load_model_weights(model, latest)
         state = load_training_state(latest, optimizer)
@@ -317,20 +325,12 @@ def train(cfg: TrainConfig) -> Path:
             g["lr"] = base * lr_factor(state["step"], warmup_steps, total_steps)
         if rank == 0:
             print(f"resuming from {latest} (epoch {state['epoch']}, step {state['step']})", file=sys.stderr)
-    else:
-        if cfg.init_checkpoint and cfg.init_weights:
-            raise ValueError("give init_checkpoint (a PViT-6D checkpoint) or init_weights (MViTv2 ImageNet), not both")
-        if cfg.init_checkpoint:
-            load_init_checkpoint(model, cfg.init_checkpoint, registry.to_metadata())
-        elif cfg.init_weights:
-            load_init_weights(model, cfg.init_weights)
     if rank == 0:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
     net = DistributedDataParallel(model) if world > 1 else model
     val_idx = list(range(rank, len(val_set), world))
     val_loader = DataLoader(Subset(val_set, val_idx), batch_size=local_batch, num_workers=cfg.workers)
-    objects_meta = registry.to_metadata()
     pre = Preprocessing(input_size=mcfg.input_size)
 
     model.train()
