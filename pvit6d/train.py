@@ -219,7 +219,10 @@ def _to(batch: dict[str, Any], device: torch.device) -> dict[str, Any]:
 
 
 def epoch_indices(n: int, epoch: int, cfg: TrainConfig, rank: int, world: int) -> list[int]:
-    """This rank's sample indices for an epoch: a seeded permutation, cut to epoch_size, split by rank."""
+    """This rank's sample indices for an epoch: a seeded permutation, cut to epoch_size, split by rank.
+
+    `epoch` is the data epoch (the training epoch plus cfg.data_epoch_offset).
+    """
     perm = np.random.default_rng([cfg.seed, 104729, epoch]).permutation(n)
     size = cfg.epoch_size or n
     reps = math.ceil(size / n)
@@ -293,6 +296,8 @@ def train(cfg: TrainConfig) -> Path:
     """Run (or resume) training; returns the folder of the best checkpoint."""
     if cfg.init_checkpoint and cfg.init_weights:
         raise ValueError("give init_checkpoint (a PViT-6D checkpoint) or init_weights (MViTv2 ImageNet), not both")
+    if cfg.data_epoch_offset < 0:
+        raise ValueError(f"data_epoch_offset must be >= 0, got {cfg.data_epoch_offset}")
     rank, world, device = setup_distributed()
     out_dir = Path(cfg.out_dir)
     torch.manual_seed(cfg.seed)
@@ -337,8 +342,9 @@ def train(cfg: TrainConfig) -> Path:
     stop = False
     while state["epoch"] < cfg.epochs and not stop:
         epoch = state["epoch"]
-        train_set.set_epoch(epoch)
-        idx = epoch_indices(len(train_set), epoch, cfg, rank, world)
+        data_epoch = epoch + cfg.data_epoch_offset
+        train_set.set_epoch(data_epoch)
+        idx = epoch_indices(len(train_set), data_epoch, cfg, rank, world)
         loader = DataLoader(Subset(train_set, idx), batch_size=local_batch, shuffle=False, drop_last=True,
                             num_workers=cfg.workers, persistent_workers=False)
         t0, sums, n = time.time(), {}, 0

@@ -49,6 +49,9 @@ class TrainConfig:
     # optimisation (the paper's recipe)
     epochs: int = 150
     epoch_size: int = 0  # samples per epoch (0: every instance once)
+    # Added to the epoch number that seeds each epoch's sample order and augmentations: a run continued
+    # from init_checkpoint sets it to the first run's epoch count, so it draws new samples, not the same ones.
+    data_epoch_offset: int = 0
     batch_size: int = 192  # global, split across ranks
     lr: float = 1.2e-4
     weight_decay: float = 1e-4

@@ -127,6 +127,24 @@ def test_init_checkpoint_of_another_model_is_refused(mini_dataset, tmp_path, mis
     assert read_pointer(tmp_path / "run", LATEST) is None
 
 
+def test_data_epoch_offset_draws_later_epochs_samples(mini_dataset, tmp_path, monkeypatch):
+    """A continued run with data_epoch_offset=k sees, at its epoch e, the samples of data epoch e + k."""
+    import pvit6d.train as train_module
+    from pvit6d.data.dataset import RoiDataset
+
+    drawn, augmented = [], []
+    real_indices, real_set_epoch = train_module.epoch_indices, RoiDataset.set_epoch
+    monkeypatch.setattr(train_module, "epoch_indices",
+                        lambda n, epoch, *a: drawn.append(epoch) or real_indices(n, epoch, *a))
+    monkeypatch.setattr(RoiDataset, "set_epoch",
+                        lambda self, epoch: augmented.append(epoch) or real_set_epoch(self, epoch))
+    train(_config(mini_dataset, tmp_path / "run", epochs=2, data_epoch_offset=5))
+    assert augmented == [5, 6]
+    assert drawn[1:] == [5, 6]  # drawn[0]: epoch 0's size, for the schedule
+    with pytest.raises(ValueError, match="data_epoch_offset"):
+        train(_config(mini_dataset, tmp_path / "bad", data_epoch_offset=-1))
+
+
 def test_unknown_config_keys_are_errors(tmp_path):
     with pytest.raises(ConfigError, match="unknown config keys"):
         load_config(None, ["--learning_rate=0.1"])
@@ -174,10 +192,13 @@ def test_two_process_torchrun_ranks_agree(mini_dataset, tmp_path):
     assert read_pointer(out, LATEST) is not None
 
 
-def test_the_shipped_configs_load_and_long_only_runs_longer():
+def test_the_shipped_configs_load_and_stage_two_only_continues_the_default_run():
     configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
     default = dataclasses.asdict(load_config(configs / "default.toml", []))
-    long = dataclasses.asdict(load_config(configs / "long.toml", []))
+    stage2 = dataclasses.asdict(load_config(configs / "default_stage2.toml", []))
     assert default["variant"] == "xs" and default["abs_pos"] is True
-    differing = {k for k in default if default[k] != long[k]}
-    assert differing == {"epochs", "out_dir", "name"} and long["epochs"] > default["epochs"]
+    differing = {k for k in default if default[k] != stage2[k]}
+    assert differing == {"epochs", "out_dir", "init_checkpoint", "data_epoch_offset"}
+    last = f"epoch-{default['epochs'] - 1:04d}"
+    assert stage2["init_checkpoint"] == f"{default['out_dir']}/{last}"
+    assert stage2["data_epoch_offset"] == default["epochs"]
