@@ -4,7 +4,8 @@ Boxes come from the ground truth (bbox_visib of each instance of a target object
 detections file is given. Poses go to a BOP19 results CSV (score = the predicted confidence of the
 detected class, time = measured seconds per image), are scored like `pvit6d eval-results`, and the
 confidence analysis is added (Spearman rho between confidence and GT 3D IoU, recall as a function of
-the confidence threshold per object, a scatter plot).
+the confidence threshold per object, a scatter plot), and so is the error breakdown (lateral, depth
+and rotation errors; the recall with the GT translation or the GT rotation put in).
 """
 
 from __future__ import annotations
@@ -30,6 +31,7 @@ from pvit6d.confidence_analysis import (
 from pvit6d.data.bop import load_targets
 from pvit6d.data.detections import load_bop22_detections
 from pvit6d.data.results import write_results_csv
+from pvit6d.error_breakdown import format_breakdown, pose_errors, summarize
 from pvit6d.geometry.box3d import pose_box_iou
 from pvit6d.inference import Detection, PoseEstimator
 from pvit6d.objects import ObjectInfo, ObjectRegistry
@@ -101,6 +103,19 @@ def confidence_points(report: Report, rows: Sequence[dict[str, Any]], scenes: di
     return points
 
 
+def error_breakdown(report: Report, rows: Sequence[dict[str, Any]], scenes: dict[int, Any],
+                    registry: ObjectRegistry) -> dict[str, Any]:
+    """`error_breakdown.summarize` of every target's assigned estimate against its GT instance."""
+    errors = []
+    for r in report.targets:
+        if r.est_index is None:
+            continue
+        est = rows[r.est_index]
+        gt = scenes[r.scene_id].gt[r.im_id][r.gt_index]
+        errors.append(pose_errors(registry[r.obj_id], est["R"], est["t"], gt.R, gt.t))
+    return summarize(errors, {o.obj_id: o.n_targets for o in report.per_object.values()})
+
+
 def evaluate(
     dataset_dir: str | Path, checkpoint: str | Path | None = None, detections_file: str | Path | None = None,
     out_dir: str | Path | None = None, device: str = "auto", precision: str = "auto", split: str = "test",
@@ -126,6 +141,7 @@ def evaluate(
         entry["spearman_rho"] = None if r is None else round(r, 3)
     times = sorted({(row["scene_id"], row["im_id"]): row["time"] for row in rows}.values())
     result["seconds_per_image"] = round(float(np.mean(times)), 4) if times else None
+    result["error_breakdown"] = error_breakdown(report, rows, scenes, registry)
     result["model"] = estimator.model_info
     if out_dir is not None:
         out = Path(out_dir)
@@ -160,6 +176,8 @@ def run_evaluate(args: argparse.Namespace) -> int:
         print(report.format_table())
         print(f"Spearman rho (confidence vs 3D IoU): all {result['spearman_rho']}, "
               f"confidence > 0.5: {result['spearman_rho_conf_gt_0_5']}")
+        print("Error breakdown (medians; ADD(-S) recall with the GT translation or the GT rotation put in):")
+        print(format_breakdown(result["error_breakdown"]))
         print(f"seconds per image: {result['seconds_per_image']}")
     return 0
 
