@@ -14,7 +14,7 @@ import argparse
 import json
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -35,7 +35,7 @@ from pvit6d.error_breakdown import format_breakdown, pose_errors, summarize
 from pvit6d.geometry.box3d import pose_box_iou
 from pvit6d.inference import Detection, PoseEstimator
 from pvit6d.objects import ObjectInfo, ObjectRegistry
-from pvit6d.scoring import Report, load_ground_truth, score_estimates
+from pvit6d.scoring import Report, TargetResult, load_ground_truth, score_estimates
 
 
 def symmetric_iou(obj: ObjectInfo, R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:
@@ -90,29 +90,26 @@ def predict_split(
     return rows
 
 
+def matched_estimates(report: Report, rows: Sequence[dict[str, Any]],
+                      scenes: dict[int, Any]) -> Iterator[tuple[TargetResult, dict[str, Any], Any]]:
+    """(target result, its assigned estimate row, the GT instance it was scored against), per target with one."""
+    for r in report.targets:
+        if r.est_index is not None:
+            yield r, rows[r.est_index], scenes[r.scene_id].gt[r.im_id][r.gt_index]
+
+
 def confidence_points(report: Report, rows: Sequence[dict[str, Any]], scenes: dict[int, Any],
                       registry: ObjectRegistry) -> list[ConfidencePoint]:
-    points = []
-    for r in report.targets:
-        if r.est_index is None:
-            continue
-        est = rows[r.est_index]
-        gt = scenes[r.scene_id].gt[r.im_id][r.gt_index]
-        iou = symmetric_iou(registry[r.obj_id], est["R"], est["t"], gt.R, gt.t)
-        points.append(ConfidencePoint(r.obj_id, float(est["score"]), iou, r.success))
-    return points
+    return [ConfidencePoint(r.obj_id, float(est["score"]),
+                            symmetric_iou(registry[r.obj_id], est["R"], est["t"], gt.R, gt.t), r.success)
+            for r, est, gt in matched_estimates(report, rows, scenes)]
 
 
 def error_breakdown(report: Report, rows: Sequence[dict[str, Any]], scenes: dict[int, Any],
                     registry: ObjectRegistry) -> dict[str, Any]:
     """`error_breakdown.summarize` of every target's assigned estimate against its GT instance."""
-    errors = []
-    for r in report.targets:
-        if r.est_index is None:
-            continue
-        est = rows[r.est_index]
-        gt = scenes[r.scene_id].gt[r.im_id][r.gt_index]
-        errors.append(pose_errors(registry[r.obj_id], est["R"], est["t"], gt.R, gt.t))
+    errors = [pose_errors(registry[r.obj_id], est["R"], est["t"], gt.R, gt.t)
+              for r, est, gt in matched_estimates(report, rows, scenes)]
     return summarize(errors, {o.obj_id: o.n_targets for o in report.per_object.values()})
 
 
