@@ -20,7 +20,9 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+import torch
 
+from pvit6d.geometry.rotation import geodesic_angle
 from pvit6d.metrics import RECALL_DIAMETER_FRACTION, add_or_adds_error
 from pvit6d.objects import ObjectInfo
 
@@ -37,12 +39,9 @@ class PoseErrors:
 
 def symmetric_rotation_angle(obj: ObjectInfo, R_est: np.ndarray, R_gt: np.ndarray) -> float:
     """Degrees in [0, 180]: min over the object's symmetry rotations S of angle(R_est, R_gt S)."""
-    R_est, R_gt = np.asarray(R_est, np.float64), np.asarray(R_gt, np.float64)
-    rel = np.einsum("ji,sjk->sik", R_est, R_gt @ obj.sym_R)  # R_est^T R_gt S, (S, 3, 3)
-    cos = (np.trace(rel, axis1=1, axis2=2) - 1) / 2
-    skew = np.stack((rel[:, 2, 1] - rel[:, 1, 2], rel[:, 0, 2] - rel[:, 2, 0], rel[:, 1, 0] - rel[:, 0, 1]), -1)
-    sin = np.linalg.norm(skew, axis=-1) / 2
-    return float(np.degrees(np.arctan2(sin, cos)).min())
+    R_sym = torch.from_numpy(np.asarray(R_gt, np.float64) @ obj.sym_R)  # (S, 3, 3)
+    angles = geodesic_angle(torch.from_numpy(np.asarray(R_est, np.float64)), R_sym)
+    return float(torch.rad2deg(angles.min()))
 
 
 def pose_errors(obj: ObjectInfo, R_est: Any, t_est: Any, R_gt: Any, t_gt: Any) -> PoseErrors:

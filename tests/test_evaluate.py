@@ -4,7 +4,9 @@ confidence analysis and the error breakdown cover every target."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import json
 from pathlib import Path
 
@@ -20,9 +22,6 @@ BREAKDOWN_KEYS = {"n_targets", "n_with_estimate", "median_lateral_d", "median_de
 @pytest.fixture(scope="module")
 def evaluated(lmo_dir, tmp_path_factory) -> tuple[dict, Path]:
     out = tmp_path_factory.mktemp("eval")
-    import contextlib
-    import io
-
     buf = io.StringIO()
     with contextlib.redirect_stdout(buf):
         assert evaluate_main([str(lmo_dir), "--out", str(out), "--json", "--device", "cpu"]) == 0
