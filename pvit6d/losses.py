@@ -22,7 +22,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pvit6d.geometry.box3d import pose_box_iou
+from pvit6d.geometry.box3d import pose_box_ious
 from pvit6d.geometry.rotation import rotation_6d_to_matrix
 from pvit6d.geometry.symmetry import symmetry_transforms
 from pvit6d.models.decode import CropGeometry, decode_poses
@@ -110,15 +110,18 @@ class PoseLoss(nn.Module):
         R_pred, t_pred = decode_poses(rot6d.cpu(), gamma.cpu(), CropGeometry(*(g.cpu() for g in geometry)),
                                       input_size, z_mode, allocentric)
         ious = torch.zeros(rot6d.shape[0], dtype=torch.float64)
-        positive = batch["positive"].cpu()
-        cls = batch["target_index"].cpu().clamp_min(0)
-        sym_R = self.sym_R.cpu().double()
-        R_gt, t_gt = batch["R"].cpu().double(), batch["t"].cpu().double()
-        for b in torch.nonzero(positive).flatten().tolist():
-            c, s = int(cls[b]), int(best_sym[b])
-            obj = self.objects[self.objects.obj_id(c)]
-            t_s = self._sym_t[c][s] if s < len(self._sym_t[c]) else np.zeros(3)
-            R_g = (R_gt[b] @ sym_R[c, s]).numpy()
-            t_g = t_gt[b].numpy() + R_gt[b].numpy() @ t_s
-            ious[b] = pose_box_iou(R_pred[b].numpy(), t_pred[b].numpy(), R_g, t_g, obj.box_min, obj.extent)
+        rows = torch.nonzero(batch["positive"].cpu()).flatten()
+        if len(rows) == 0:
+            return ious
+        cls = batch["target_index"].cpu()[rows].tolist()
+        sym = best_sym.cpu()[rows].tolist()
+        R_gt, t_gt = batch["R"].cpu().double()[rows].numpy(), batch["t"].cpu().double()[rows].numpy()
+        sym_R = self.sym_R.cpu().double().numpy()[cls, sym]  # (P, 3, 3)
+        sym_t = np.array([self._sym_t[c][s] if s < len(self._sym_t[c]) else np.zeros(3)
+                          for c, s in zip(cls, sym, strict=True)])  # (P, 3) mm; padded copies are identities
+        objs = [self.objects[self.objects.obj_id(c)] for c in cls]
+        ious[rows] = torch.from_numpy(pose_box_ious(
+            R_pred[rows].double().numpy(), t_pred[rows].double().numpy(),
+            R_gt @ sym_R, t_gt + np.einsum("pij,pj->pi", R_gt, sym_t),
+            np.stack([o.box_min for o in objs]), np.stack([o.extent for o in objs])))
         return ious

@@ -6,7 +6,14 @@ from scipy.optimize import linprog
 from scipy.spatial import ConvexHull, HalfspaceIntersection
 from scipy.spatial.transform import Rotation
 
-from pvit6d.geometry.box3d import box_corners, box_volume, oriented_box_iou, pose_box_iou
+from pvit6d.geometry.box3d import (
+    box_corners,
+    box_volume,
+    oriented_box_iou,
+    oriented_box_ious,
+    pose_box_iou,
+    pose_box_ious,
+)
 
 
 def _halfspaces(R, t, box_min, box_size):
@@ -81,3 +88,55 @@ def test_volume_and_bad_size():
     assert box_volume(box_corners([0, 0, 0], [1, 2, 3])) == pytest.approx(6.0)
     with pytest.raises(ValueError, match="positive"):
         box_corners([0, 0, 0], [1, 0, 3])
+
+
+def test_a_batch_matches_the_oracle_pair_by_pair():
+    rng = np.random.default_rng(7)
+    n = 40
+    box_min, box_size = -rng.uniform(10, 100, (n, 3)), rng.uniform(20, 200, (n, 3))
+    Ra = Rotation.random(n, random_state=rng).as_matrix()
+    ta = rng.normal(0, 100, (n, 3)) + [0, 0, 800]
+    Rb = Rotation.from_rotvec(rng.normal(0, 0.5, (n, 3))).as_matrix() @ Ra
+    tb = ta + rng.normal(0, 30, (n, 3))
+    got = pose_box_ious(Ra, ta, Rb, tb, box_min, box_size)
+    want = [_oracle_iou(Ra[i], ta[i], Rb[i], tb[i], box_min[i], box_size[i]) for i in range(n)]
+    assert got.shape == (n,)
+    np.testing.assert_allclose(got, want, atol=1e-9)
+
+
+def test_special_cases_in_one_batch_do_not_affect_each_other():
+    """Identical, symmetric, disjoint, touching, contained and generic pairs side by side."""
+    cube = box_corners([-10, -10, -10], [20, 20, 20])
+    brick = box_corners([-10, -20, -30], [20, 40, 60])
+    Rz = Rotation.from_euler("z", 90, degrees=True).as_matrix()
+    Rg = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    pairs = [(brick, brick), (cube, cube @ Rz.T), (cube, cube + [100, 0, 0]), (cube, cube + [20, 0, 0]),
+             (cube, cube * 0.5), (brick, brick @ Rz.T), (brick, brick @ Rg.T + [3, 4, 5])]
+    a = np.stack([p[0] for p in pairs]) + [0, 0, 700]
+    b = np.stack([p[1] for p in pairs]) + [0, 0, 700]
+    got = oriented_box_ious(a, b)
+    assert got[:6] == pytest.approx([1.0, 1.0, 0.0, 0.0, 1 / 8, 24000 / 72000], abs=1e-12)
+    assert got[6] == pytest.approx(oriented_box_iou(a[6], b[6]), abs=1e-15)
+    assert 0.0 < got[6] < 1.0
+
+
+def test_batched_shapes_are_checked():
+    c = box_corners([0, 0, 0], [1, 1, 1])
+    with pytest.raises(ValueError, match=r"\(N, 8, 3\)"):
+        oriented_box_ious(c, c)
+    with pytest.raises(ValueError, match="positive"):
+        pose_box_ious(np.eye(3)[None], np.zeros((1, 3)), np.eye(3)[None], np.zeros((1, 3)), [0, 0, 0], [1, -1, 1])
+
+
+def test_nearly_coincident_and_nearly_touching_boxes():
+    """Poses equal up to float32 rounding (a network's perfect prediction) give IoU 1, not a lost face;
+    boxes side by side up to the same rounding give 0."""
+    rng = np.random.default_rng(3)
+    n = 300
+    box_min, box_size = -rng.uniform(10, 100, (n, 3)), rng.uniform(20, 200, (n, 3))
+    R = Rotation.random(n, random_state=rng).as_matrix()
+    t = rng.normal(0, 200, (n, 3)) + [0, 0, 900]
+    R32, t32 = R.astype(np.float32).astype(np.float64), t.astype(np.float32).astype(np.float64)
+    np.testing.assert_allclose(pose_box_ious(R, t, R32, t32, box_min, box_size), 1.0, atol=1e-5)
+    beside = t32 + np.einsum("nij,nj->ni", R32, box_size * [1, 0, 0])  # shifted by one box length along x
+    np.testing.assert_allclose(pose_box_ious(R, t, R32, beside, box_min, box_size), 0.0, atol=1e-5)

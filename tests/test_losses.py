@@ -1,0 +1,72 @@
+"""PoseLoss on real RoI samples of the LM-O slice: the confidence targets are the exact box IoUs."""
+
+import numpy as np
+import pytest
+import torch
+from torch.utils.data import default_collate
+
+from pvit6d.data.dataset import RoiDataset, SampleConfig
+from pvit6d.geometry.box3d import pose_box_iou
+from pvit6d.geometry.rotation import matrix_to_rotation_6d, rotation_6d_to_matrix
+from pvit6d.losses import LossConfig, PoseLoss
+from pvit6d.models.decode import CropGeometry, decode_poses
+from pvit6d.models.pvit6d import PViT6DOutput
+from pvit6d.objects import ObjectRegistry
+
+INPUT_SIZE = 64
+
+
+@pytest.fixture(scope="module")
+def loss_and_batch(lmo_dir):
+    objects = ObjectRegistry.from_models_dir(lmo_dir / "models", n_points=200)
+    config = SampleConfig(input_size=INPUT_SIZE, fp_wrong_class=0.25, fp_background=0.15)
+    data = RoiDataset([lmo_dir / "test"], objects, config, seed=4)
+    batch = default_collate([data[i] for i in range(0, len(data), max(1, len(data) // 40))][:40])
+    assert 0 < int(batch["positive"].sum()) < len(batch["positive"]), "want positives and negatives"
+    # LM-O's GT rotations are stored rounded (det up to 1.014): orthonormalise them, R and R_target
+    # alike (Gram-Schmidt commutes with the rotation between them), so a perfect prediction exists.
+    for key in ("R", "R_target"):
+        batch[key] = rotation_6d_to_matrix(matrix_to_rotation_6d(batch[key]))
+    return PoseLoss(objects, LossConfig(n_points=64)), batch
+
+
+def _output(rot6d: torch.Tensor, gamma: torch.Tensor, n_classes: int) -> PViT6DOutput:
+    return PViT6DOutput(rot6d=rot6d, gamma=gamma, conf_logits=torch.zeros(len(rot6d), n_classes))
+
+
+def test_a_perfect_prediction_gets_iou_one_and_negatives_zero(loss_and_batch):
+    loss, batch = loss_and_batch
+    out = _output(matrix_to_rotation_6d(batch["R_target"]), batch["gamma"].clone(), len(loss.objects))
+    _, parts, extra = loss(out, batch, INPUT_SIZE, "sizp", True)
+    pos = batch["positive"]
+    assert parts["rot"] < 1e-5 and parts["centroid"] < 1e-5 and parts["z"] < 1e-5
+    np.testing.assert_allclose(extra["iou"][pos].numpy(), 1.0, atol=1e-4)
+    assert torch.all(extra["iou"][~pos] == 0)
+    cls = batch["target_index"].clamp_min(0)
+    target = extra["conf_target"]
+    assert torch.allclose(target[pos, cls[pos]], extra["iou"][pos].float())
+    assert torch.count_nonzero(target) == int(pos.sum())
+
+
+def test_confidence_targets_are_the_pairwise_iou_against_the_chosen_symmetric_copy(loss_and_batch):
+    loss, batch = loss_and_batch
+    g = torch.Generator().manual_seed(0)
+    rot6d = matrix_to_rotation_6d(batch["R_target"]) + 0.3 * torch.randn(len(batch["R"]), 6, generator=g)
+    gamma = batch["gamma"] + torch.tensor([0.05, 0.05, 0.1]) * torch.randn(len(batch["R"]), 3, generator=g)
+    _, _, extra = loss(_output(rot6d, gamma, len(loss.objects)), batch, INPUT_SIZE, "sizp", True)
+    best_sym = loss.rotation_errors(rotation_6d_to_matrix(rot6d), batch["R_target"],
+                                    batch["target_index"].clamp_min(0)).argmin(1)
+    geometry = CropGeometry(batch["cam_K"], batch["center"], batch["side"], batch["focal"], batch["diameter"])
+    R_pred, t_pred = decode_poses(rot6d, gamma, geometry, INPUT_SIZE, "sizp", True)
+    checked = 0
+    for b in torch.nonzero(batch["positive"]).flatten().tolist():
+        c, s = int(batch["target_index"][b]), int(best_sym[b])
+        obj = loss.objects[loss.objects.obj_id(c)]
+        R_gt, t_gt = batch["R"][b].double().numpy(), batch["t"][b].double().numpy()
+        t_s = loss._sym_t[c][s] if s < len(loss._sym_t[c]) else np.zeros(3)
+        want = pose_box_iou(R_pred[b].numpy(), t_pred[b].numpy(), R_gt @ loss.sym_R[c, s].double().numpy(),
+                            t_gt + R_gt @ t_s, obj.box_min, obj.extent)
+        assert float(extra["iou"][b]) == pytest.approx(want, abs=1e-9)
+        checked += 1
+    assert checked > 5
+    assert 0.0 < float(extra["iou"][batch["positive"]].mean()) < 0.99
