@@ -1,6 +1,7 @@
 """Training pipeline tests on a mini-dataset rendered by the project's own synth (OSMesa)."""
 
 import dataclasses
+import itertools
 import json
 import os
 import shutil
@@ -192,13 +193,14 @@ def test_two_process_torchrun_ranks_agree(mini_dataset, tmp_path):
     assert read_pointer(out, LATEST) is not None
 
 
-def test_the_shipped_configs_load_and_stage_two_only_continues_the_default_run():
+def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before():
     configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
-    default = dataclasses.asdict(load_config(configs / "default.toml", []))
-    stage2 = dataclasses.asdict(load_config(configs / "default_stage2.toml", []))
-    assert default["variant"] == "xs" and default["abs_pos"] is True
-    differing = {k for k in default if default[k] != stage2[k]}
-    assert differing == {"epochs", "out_dir", "init_checkpoint", "data_epoch_offset"}
-    last = f"epoch-{default['epochs'] - 1:04d}"
-    assert stage2["init_checkpoint"] == f"{default['out_dir']}/{last}"
-    assert stage2["data_epoch_offset"] == default["epochs"]
+    stages = [dataclasses.asdict(load_config(configs / name, []))
+              for name in ("default.toml", "default_stage2.toml", "default_stage3.toml")]
+    assert stages[0]["variant"] == "xs" and stages[0]["abs_pos"] is True
+    for before, after in itertools.pairwise(stages):
+        differing = {k for k in before if before[k] != after[k]}
+        assert differing == {"epochs", "out_dir", "init_checkpoint", "data_epoch_offset"}
+        last = f"epoch-{before['epochs'] - 1:04d}"
+        assert after["init_checkpoint"] == f"{before['out_dir']}/{last}"
+        assert after["data_epoch_offset"] == before["data_epoch_offset"] + before["epochs"]
