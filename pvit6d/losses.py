@@ -50,7 +50,7 @@ class PoseLoss(nn.Module):
         super().__init__()
         self.config = config
         self.objects = objects
-        points, sym_R, self._sym_t = [], [], []
+        points, sym_R, sym_t = [], [], []
         for obj in objects:
             if obj.points is None:
                 raise ValueError(f"object {obj.obj_id} has no sampled points; load the registry from its models folder")
@@ -59,10 +59,13 @@ class PoseLoss(nn.Module):
             points.append(np.resize(p, (config.n_points, 3)))
             R_s, t_s = symmetry_transforms(obj.model_info(), max_sym_disc_step=LOSS_SYM_STEP)
             sym_R.append(R_s)
-            self._sym_t.append(t_s)
+            sym_t.append(t_s)
         s_max = max(len(s) for s in sym_R)
         # Pad every class to s_max copies with its identity (BOP lists the identity first).
         sym = np.stack([np.concatenate([s, np.repeat(s[:1], s_max - len(s), 0)]) for s in sym_R])
+        self._sym_t = np.stack([np.concatenate([t, np.zeros((s_max - len(t), 3))]) for t in sym_t])  # (C, S, 3) mm
+        self._box_min = np.stack([obj.box_min for obj in objects])  # (C, 3) mm
+        self._box_size = np.stack([obj.extent for obj in objects])  # (C, 3) mm
         self.register_buffer("points", torch.tensor(np.stack(points), dtype=torch.float32))  # (C, P, 3)
         self.register_buffer("sym_R", torch.tensor(sym, dtype=torch.float32))  # (C, S, 3, 3)
 
@@ -117,11 +120,9 @@ class PoseLoss(nn.Module):
         sym = best_sym.cpu()[rows].tolist()
         R_gt, t_gt = batch["R"].cpu().double()[rows].numpy(), batch["t"].cpu().double()[rows].numpy()
         sym_R = self.sym_R.cpu().double().numpy()[cls, sym]  # (P, 3, 3)
-        sym_t = np.array([self._sym_t[c][s] if s < len(self._sym_t[c]) else np.zeros(3)
-                          for c, s in zip(cls, sym, strict=True)])  # (P, 3) mm; padded copies are identities
-        objs = [self.objects[self.objects.obj_id(c)] for c in cls]
+        sym_t = self._sym_t[cls, sym]  # (P, 3) mm
         ious[rows] = torch.from_numpy(pose_box_ious(
-            R_pred[rows].double().numpy(), t_pred[rows].double().numpy(),
+            R_pred[rows].numpy(), t_pred[rows].numpy(),
             R_gt @ sym_R, t_gt + np.einsum("pij,pj->pi", R_gt, sym_t),
-            np.stack([o.box_min for o in objs]), np.stack([o.extent for o in objs])))
+            self._box_min[cls], self._box_size[cls]))
         return ious

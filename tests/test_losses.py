@@ -63,9 +63,8 @@ def test_confidence_targets_are_the_pairwise_iou_against_the_chosen_symmetric_co
         c, s = int(batch["target_index"][b]), int(best_sym[b])
         obj = loss.objects[loss.objects.obj_id(c)]
         R_gt, t_gt = batch["R"][b].double().numpy(), batch["t"][b].double().numpy()
-        t_s = loss._sym_t[c][s] if s < len(loss._sym_t[c]) else np.zeros(3)
         want = pose_box_iou(R_pred[b].numpy(), t_pred[b].numpy(), R_gt @ loss.sym_R[c, s].double().numpy(),
-                            t_gt + R_gt @ t_s, obj.box_min, obj.extent)
+                            t_gt + R_gt @ loss._sym_t[c, s], obj.box_min, obj.extent)
         assert float(extra["iou"][b]) == pytest.approx(want, abs=1e-9)
         checked += 1
     assert checked > 5

@@ -29,11 +29,16 @@ _MAX_VERTICES = 12
 
 def box_corners(box_min: Any, box_size: Any) -> np.ndarray:
     """The 8 corners (8, 3) of the axis-aligned box [box_min, box_min + box_size], corner order above."""
-    box_min = np.asarray(box_min, dtype=np.float64).reshape(3)
-    box_size = np.asarray(box_size, dtype=np.float64).reshape(3)
-    if np.any(box_size <= 0) or not np.all(np.isfinite(box_size)):
-        raise ValueError(f"box size must be 3 positive finite numbers, got {box_size.tolist()}")
-    return box_min + _CORNER_BITS * box_size
+    return _boxes_corners(np.reshape(box_min, (1, 3)), np.reshape(box_size, (1, 3)))[0]
+
+
+def _boxes_corners(box_min: np.ndarray, box_size: np.ndarray) -> np.ndarray:
+    """(N, 8, 3) corners of the boxes [box_min, box_min + box_size], each (N, 3) mm."""
+    box_min, box_size = np.asarray(box_min, np.float64), np.asarray(box_size, np.float64)
+    bad = np.any(box_size <= 0, axis=-1) | ~np.all(np.isfinite(box_size), axis=-1)
+    if np.any(bad):
+        raise ValueError(f"box size must be 3 positive finite numbers, got {box_size[np.argmax(bad)].tolist()}")
+    return box_min[:, None] + _CORNER_BITS[None] * box_size[:, None]
 
 
 def box_volume(corners: np.ndarray) -> float:
@@ -102,17 +107,18 @@ def box_intersection_volumes(corners_a: np.ndarray, corners_b: np.ndarray) -> np
     poly[:, :, :4] = np.concatenate((faces_a, faces_b), axis=1)
     poly = poly.reshape(N * 12, _MAX_VERTICES, 3)
     count = np.full(N * 12, 4)
-    n_poly = np.concatenate((n_a, n_b), axis=1)  # (N, 12, 3)
-    from_b = np.arange(12)[None] >= 6
+    # The 6 clipping planes of each polygon: those of the other box.
+    normal = np.repeat(np.stack((n_b, n_a), 1), 6, axis=1)  # (N, 12, 6, 3)
+    offset = np.repeat(np.stack((d_b, d_a), 1), 6, axis=1)  # (N, 12, 6)
+    # Points within eps of a plane count as inside, except on a face of B against a plane of A facing
+    # the same way: (nearly) coplanar faces with one outward normal are then counted once, through A,
+    # while touching faces (opposite normals) keep both pieces, which cancel.
+    same_way = np.einsum("nfi,nfki->nfk", np.concatenate((n_a, n_b), axis=1), normal) > 0
+    from_b = (np.arange(12) >= 6)[None, :, None]
+    tol = np.where(from_b & same_way, -eps[:, None, None], eps[:, None, None])  # (N, 12, 6)
     for k in range(6):
-        normal = np.concatenate((np.repeat(n_b[:, k:k + 1], 6, 1), np.repeat(n_a[:, k:k + 1], 6, 1)), 1)
-        offset = np.concatenate((np.repeat(d_b[:, k:k + 1], 6, 1), np.repeat(d_a[:, k:k + 1], 6, 1)), 1)
-        # Points within eps of a plane count as inside, except on a face of B against a plane of A
-        # facing the same way: (nearly) coplanar faces with one outward normal are then counted once,
-        # through A, while touching faces (opposite normals) keep both pieces, which cancel.
-        same_way = np.einsum("nfi,nfi->nf", n_poly, normal) > 0
-        tol = np.where(from_b & same_way, -eps[:, None], eps[:, None])
-        poly, count = _clip_polygons(poly, count, normal.reshape(-1, 3), offset.reshape(-1), tol.reshape(-1))
+        poly, count = _clip_polygons(poly, count, normal[:, :, k].reshape(-1, 3), offset[:, :, k].reshape(-1),
+                                     tol[:, :, k].reshape(-1))
     # Signed tetrahedra (v0, vk, vk+1, ref) of each polygon's fan, ref = centre of box A.
     v = poly.reshape(N, 12, _MAX_VERTICES, 3) - ca.mean(1)[:, None, None]
     count = count.reshape(N, 12)
@@ -138,11 +144,7 @@ def pose_box_ious(R_a: Any, t_a: Any, R_b: Any, t_b: Any, box_min: Any, box_size
     box_size (N, 3) or (3,) mm (models_info.json's min_* and size_*)."""
     R_a, R_b = np.asarray(R_a, np.float64), np.asarray(R_b, np.float64)
     N = R_a.shape[0]
-    box_min = np.broadcast_to(np.asarray(box_min, np.float64), (N, 3))
-    box_size = np.broadcast_to(np.asarray(box_size, np.float64), (N, 3))
-    if np.any(box_size <= 0) or not np.all(np.isfinite(box_size)):
-        raise ValueError("box sizes must be positive finite numbers")
-    corners = box_min[:, None] + _CORNER_BITS[None] * box_size[:, None]  # (N, 8, 3)
+    corners = _boxes_corners(np.broadcast_to(box_min, (N, 3)), np.broadcast_to(box_size, (N, 3)))
     ca = np.einsum("nij,nkj->nki", R_a, corners) + np.asarray(t_a, np.float64).reshape(N, 1, 3)
     cb = np.einsum("nij,nkj->nki", R_b, corners) + np.asarray(t_b, np.float64).reshape(N, 1, 3)
     return oriented_box_ious(ca, cb)
@@ -150,7 +152,5 @@ def pose_box_ious(R_a: Any, t_a: Any, R_b: Any, t_b: Any, box_min: Any, box_size
 
 def pose_box_iou(R_a: Any, t_a: Any, R_b: Any, t_b: Any, box_min: Any, box_size: Any) -> float:
     """IoU of an object's model box placed by pose a and by pose b (R (3, 3), t (3,) mm)."""
-    corners = box_corners(box_min, box_size)
-    ca = corners @ np.asarray(R_a, dtype=np.float64).T + np.asarray(t_a, dtype=np.float64).reshape(3)
-    cb = corners @ np.asarray(R_b, dtype=np.float64).T + np.asarray(t_b, dtype=np.float64).reshape(3)
-    return oriented_box_iou(ca, cb)
+    return float(pose_box_ious(np.reshape(R_a, (1, 3, 3)), np.reshape(t_a, (1, 3)), np.reshape(R_b, (1, 3, 3)),
+                               np.reshape(t_b, (1, 3)), box_min, box_size)[0])
