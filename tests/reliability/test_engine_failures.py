@@ -140,7 +140,8 @@ def test_a_hung_batch_under_load_trips_the_watchdog(checkpoint_dir, figures):
           and after[0].endswith("engine_hung"))
     figures.record("watchdog", passed=ok,
                    measured=f"batch {stub.hang_batch} hung for {stub.hang_for_s:.0f} s (watchdog {watchdog_s} s): its "
-                            f"{len(timeouts)} requests answered 500 inference_timeout {tripped_after:.2f} s after it "
+                            f"{len(timeouts)} request{'' if len(timeouts) == 1 else 's'} answered 500 "
+                            f"inference_timeout {tripped_after:.2f} s after it "
                             f"started, {len(hung)} queued/later ones 503 / UNAVAILABLE engine_hung, {len(okays)} "
                             f"earlier ones ok; /healthz/live {live_http.status_code}, gRPC liveness "
                             f"{'SERVING' if grpc_live else 'NOT_SERVING'}, pvit6d_live {live_metric:.0f}",
