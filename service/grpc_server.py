@@ -31,7 +31,7 @@ from service.auth import TokenCheck
 from service.domain import PoseRequest, PoseResult, build_request, camera_matrix
 from service.errors import GRPC_CODE_METADATA_KEY, ErrorKind, ServiceError, internal, invalid
 from service.metrics import ServiceMetrics
-from service.pose_service import PoseService
+from service.pose_service import DEADLINE_SLACK_S, PoseService
 from service.render import render_png
 from service.settings import ServiceSettings
 
@@ -114,8 +114,15 @@ def result_message(contract: Contract, result: PoseResult) -> Any:
 
 
 def _deadline(context: grpc.aio.ServicerContext) -> float | None:
+    now = time.monotonic()  # read before time_remaining: never later than gRPC's own deadline
     remaining = context.time_remaining()
-    return None if remaining is None else time.monotonic() + max(0.0, remaining)
+    return None if remaining is None else now + max(0.0, remaining)
+
+
+def _cancelled_outcome(deadline: float | None) -> str:
+    """The request-metric outcome of a call cancelled under us: gRPC also cancels a call at its deadline."""
+    late = deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S
+    return ErrorKind.DEADLINE.value if late else "cancelled"
 
 
 def _metadata(context: grpc.aio.ServicerContext, key: str) -> str | None:
@@ -144,17 +151,18 @@ class PoseEstimationServicer:
                      answer: Callable[[PoseRequest], Awaitable[Any]]) -> Any:
         started = time.monotonic()
         outcome, code = "ok", None
+        deadline = _deadline(context)
         try:
             self.auth.check(_metadata(context, "authorization"))
             if not self.service.accepting:
                 raise self.service.not_ready_reason()
-            req = parse_request(self.contract, raw, self.settings, _deadline(context))
+            req = parse_request(self.contract, raw, self.settings, deadline)
             return await answer(req)
         except ServiceError as exc:
             outcome, code = exc.kind.value, exc.code
             await self._abort(context, exc)
         except asyncio.CancelledError:
-            outcome = "cancelled"
+            outcome = _cancelled_outcome(deadline)
             raise
         except Exception:
             log.exception("unexpected error in a gRPC call")
@@ -203,7 +211,7 @@ class PoseEstimationServicer:
             outcome, code = exc.kind.value, exc.code
             return None, exc
         except asyncio.CancelledError:
-            outcome = "cancelled"
+            outcome = _cancelled_outcome(deadline)
             raise
         except Exception:
             log.exception("unexpected error in a StreamPoses frame")

@@ -28,6 +28,10 @@ from service.settings import ServiceSettings
 
 log = logging.getLogger("pvit6d.service")
 
+# A caller cancelled this close to (or after) its deadline was cancelled by the deadline: its RoIs count
+# as expired, not as cancelled (seconds).
+DEADLINE_SLACK_S = 0.05
+
 
 class PoseService:
     """Shared by REST and gRPC; lives on the event loop."""
@@ -176,8 +180,12 @@ class PoseService:
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
             _, pending = await asyncio.wait(futures, timeout=timeout, return_when=asyncio.FIRST_EXCEPTION)
         except asyncio.CancelledError:
-            for f in futures:
-                f.cancel()  # queued RoIs leave the queue and never reach the device
+            if deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S:
+                # the transport gave up at the deadline (gRPC cancels the call then, racing our own timeout)
+                self.batcher.expire(futures)
+            else:
+                for f in futures:
+                    f.cancel()  # queued RoIs leave the queue and never reach the device
             raise
         failed = next((f for f in futures if f.done() and not f.cancelled() and f.exception() is not None), None)
         if failed is not None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
@@ -12,6 +13,8 @@ from service.batcher import Batcher
 from service.engine import Engine, EngineState
 from service.errors import ErrorKind, ServiceError
 from service.metrics import ServiceMetrics
+from service.pose_service import PoseService
+from service.settings import ServiceSettings
 from tests.service.stub_estimator import StubEstimator, StubRoI
 
 
@@ -152,6 +155,36 @@ def test_cancelled_rois_leave_the_queue_and_never_reach_the_device():
             await asyncio.sleep(0.05)
             assert [r.tag for r in stub.seen] == ["first"]
             assert rig.batcher.cancelled == 4 and rig.counter("pvit6d_rois_cancelled_total") == 4
+    asyncio.run(main())
+
+
+def test_a_caller_cancelled_at_its_deadline_has_its_rois_expired_and_one_cancelled_early_has_them_cancelled():
+    """Regression (a CI failure): gRPC cancels a call when its deadline passes, racing the service's own
+    timeout. RoIs of a caller cancelled at its deadline count as expired; before it, as cancelled."""
+    async def main() -> None:
+        stub = StubEstimator()
+        stub.gate = threading.Event()
+        async with Rig(stub, max_batch_rois=8, max_wait_ms=0, max_queue_rois=8) as rig:
+            service = PoseService(ServiceSettings(), rig.engine, rig.batcher, rig.metrics, ThreadPoolExecutor(1))
+            first = rig.submit(rois(1, "first"))
+            while not stub.batches:
+                await asyncio.sleep(0.005)
+            for tag, deadline_in, block_s in (("at-deadline", 0.1, 0.15), ("early", 5.0, 0.0)):
+                call = asyncio.ensure_future(service._run_rois(rois(2, tag), time.monotonic() + deadline_in,
+                                                               rig.batcher.reserve(2)))
+                while rig.batcher.queued < 2:
+                    await asyncio.sleep(0.001)
+                time.sleep(block_s)  # the loop is blocked past the deadline: the cancel wakes the call first
+                call.cancel()
+                with pytest.raises(asyncio.CancelledError):
+                    await call
+                assert rig.batcher.load == 0
+            assert rig.batcher.expired == 2 and rig.counter("pvit6d_rois_expired_total") == 2
+            assert rig.batcher.cancelled == 2 and rig.counter("pvit6d_rois_cancelled_total") == 2
+            stub.gate.set()
+            assert await gather_codes(first) == ["ok"]
+            await asyncio.sleep(0.05)
+            assert [r.tag for r in stub.seen] == ["first"]
     asyncio.run(main())
 
 

@@ -183,7 +183,9 @@ def test_expired_requests_are_answered_504_and_their_rois_never_reach_the_engine
         with pytest.raises(PoseServiceError) as info:
             grpc_call.result(30)
         assert info.value.status == "DEADLINE_EXCEEDED"
-        wait_for(lambda: counter(srv, "pvit6d_rois_expired_total") == 2)
+        wait_for(lambda: counter(srv, "pvit6d_rois_expired_total") == 2)  # also when gRPC cancelled the call first
+        wait_for(lambda: counter(srv, "pvit6d_request_duration_seconds_count", transport="grpc",
+                                 outcome="deadline") == 1)
         stub.gate.set()
         assert len(blocker.result(30)["poses"]) == 1
         assert len(http.estimate(IMAGE, images.CAMERA, ONE)["poses"]) == 1
