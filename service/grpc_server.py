@@ -31,7 +31,7 @@ from service.auth import TokenCheck
 from service.domain import PoseRequest, PoseResult, build_request, camera_matrix
 from service.errors import GRPC_CODE_METADATA_KEY, ErrorKind, ServiceError, internal, invalid
 from service.metrics import ServiceMetrics
-from service.pose_service import DEADLINE_SLACK_S, PoseService
+from service.pose_service import PoseService, cancelled_by_deadline
 from service.render import render_png
 from service.settings import ServiceSettings
 
@@ -121,8 +121,7 @@ def _deadline(context: grpc.aio.ServicerContext) -> float | None:
 
 def _cancelled_outcome(deadline: float | None) -> str:
     """The request-metric outcome of a call cancelled under us: gRPC also cancels a call at its deadline."""
-    late = deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S
-    return ErrorKind.DEADLINE.value if late else "cancelled"
+    return ErrorKind.DEADLINE.value if cancelled_by_deadline(deadline) else "cancelled"
 
 
 def _metadata(context: grpc.aio.ServicerContext, key: str) -> str | None:

@@ -28,9 +28,14 @@ from service.settings import ServiceSettings
 
 log = logging.getLogger("pvit6d.service")
 
-# A caller cancelled this close to (or after) its deadline was cancelled by the deadline: its RoIs count
-# as expired, not as cancelled (seconds).
+# A caller cancelled this close to (or after) its deadline was cancelled by the deadline (gRPC cancels a
+# call when its deadline passes, racing the service's own timeout): its RoIs count as expired (seconds).
 DEADLINE_SLACK_S = 0.05
+
+
+def cancelled_by_deadline(deadline: float | None) -> bool:
+    """Whether a cancellation now is the deadline's (deadline: time.monotonic() seconds, None: none)."""
+    return deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S
 
 
 class PoseService:
@@ -180,8 +185,7 @@ class PoseService:
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
             _, pending = await asyncio.wait(futures, timeout=timeout, return_when=asyncio.FIRST_EXCEPTION)
         except asyncio.CancelledError:
-            if deadline is not None and time.monotonic() >= deadline - DEADLINE_SLACK_S:
-                # the transport gave up at the deadline (gRPC cancels the call then, racing our own timeout)
+            if cancelled_by_deadline(deadline):
                 self.batcher.expire(futures)
             else:
                 for f in futures:
