@@ -197,7 +197,8 @@ def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before()
     configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
     stages = [dataclasses.asdict(load_config(configs / name, []))
               for name in ("default.toml", "default_stage2.toml", "default_stage3.toml", "default_stage4.toml",
-                           "default_stage5.toml", "default_stage6.toml", "default_stage7.toml")]
+                           "default_stage5.toml", "default_stage6.toml", "default_stage7.toml",
+                           "default_stage8.toml")]
     assert stages[0]["variant"] == "xs" and stages[0]["abs_pos"] is True
     for before, after in itertools.pairwise(stages):
         differing = {k for k in before if before[k] != after[k]}
