@@ -195,10 +195,11 @@ def test_two_process_torchrun_ranks_agree(mini_dataset, tmp_path):
 
 def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before():
     configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
-    stages = [dataclasses.asdict(load_config(configs / name, []))
-              for name in ("default.toml", "default_stage2.toml", "default_stage3.toml", "default_stage4.toml",
-                           "default_stage5.toml", "default_stage6.toml", "default_stage7.toml",
-                           "default_stage8.toml")]
+    numbered = sorted((int(p.stem.removeprefix("default_stage")), p) for p in configs.glob("default_stage*.toml"))
+    assert [n for n, _ in numbered] == list(range(2, len(numbered) + 2)), "stage configs must be numbered 2..N"
+    stages = [dataclasses.asdict(load_config(path, []))
+              for path in [configs / "default.toml"] + [p for _, p in numbered]]
+    assert len(stages) >= 8
     assert stages[0]["variant"] == "xs" and stages[0]["abs_pos"] is True
     for before, after in itertools.pairwise(stages):
         differing = {k for k in before if before[k] != after[k]}
