@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -39,3 +40,18 @@ def test_gpu_sh_runs_in_its_reduced_cpu_mode_and_writes_every_figure(tmp_path):
     assert summary["card"] == card["card"] and summary["model_rois_per_s"]
     assert summary["service_capacity_rois_per_s"] == service["capacity"]
     assert seconds < 480  # the GPU run must finish in under 8 minutes; the reduced one well within it
+
+    # the report of that run: its BENCHMARKS.md section and plots, rebuilt from service.json alone
+    md, plots = tmp_path / "BENCHMARKS.md", tmp_path / "plots"
+    md.write_text("# before\n<!-- service-bench:begin -->\nold\n<!-- service-bench:end -->\n# after\n")
+    proc = subprocess.run([sys.executable, str(REPO / "bench" / "service.py"), "--from-json",
+                           str(out / "service.json"), "--write-md", str(md), "--plots-dir", str(plots)],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    text = md.read_text()
+    assert text.startswith("# before\n") and text.endswith("# after\n") and "\nold\n" not in text
+    ratio = service["ratios"]["service_rest_vs_engine"]
+    met = service["targets_met"]["service >= 0.9x engine only (REST)"]
+    assert f"| {ratio:.2f} | >= 0.9 | {'yes' if met else '**no**'} |" in text
+    assert (plots / "service_throughput.png").stat().st_size > 0 and (plots / "service_latency_cdf.png").is_file()
+    assert "![service_latency_cdf](plots/service_latency_cdf.png)" in text

@@ -22,7 +22,8 @@ from bench.load_generator import (
 )
 from bench.md_section import replace_section
 from bench.model import MODEL_BEGIN, MODEL_END
-from bench.service import BEGIN, END, metric_sums, write_md
+from bench.service import metric_sums
+from bench.service_report import BEGIN, END, write_md
 from tests.service.conftest import server_settings
 from tests.service.server_thread import ServerThread
 from tests.service.stub_estimator import StubEstimator
