@@ -10,7 +10,9 @@ For a target with an assigned estimate (R_est, t_est) and the GT instance it was
 - passes_with_gt_R: the same for (R_gt, t_est), whether the translation alone would pass.
 
 `summarize` reports, per object and over all, the medians of the first three and the two recalls in
-percent, over the targets that had an estimate (targets without one are counted apart).
+percent, over the targets that had an estimate (targets without one are counted apart), and the percent
+of estimates turned the wrong way (rotation_deg > FLIP_DEG): flips, mostly across a near-symmetry that
+the object's declared symmetries do not cover (a median does not show them until they are half).
 """
 
 from __future__ import annotations
@@ -25,6 +27,8 @@ import torch
 from pvit6d.geometry.rotation import geodesic_angle
 from pvit6d.metrics import RECALL_DIAMETER_FRACTION, add_or_adds_error
 from pvit6d.objects import ObjectInfo
+
+FLIP_DEG = 90.0  # a rotation error above this (symmetries taken out) counts as a flip
 
 
 @dataclass(frozen=True)
@@ -80,6 +84,7 @@ def _summary(errors: Sequence[PoseErrors], n_targets: int) -> dict[str, Any]:
         "median_rotation_deg": median([e.rotation_deg for e in errors]),
         "recall_with_gt_t": recall([e.passes_with_gt_t for e in errors]),
         "recall_with_gt_R": recall([e.passes_with_gt_R for e in errors]),
+        "flipped_pct": recall([e.rotation_deg > FLIP_DEG for e in errors]),
     }
 
 
@@ -87,7 +92,8 @@ def summarize(errors: Sequence[PoseErrors], n_targets: dict[int, int]) -> dict[s
     """{"all": {...}, "per_object": {"<obj_id>": {...}}}; n_targets: {obj_id: targets, with or without estimate}.
 
     Each entry: n_targets, n_with_estimate, median_lateral_d, median_depth_d, median_rotation_deg,
-    recall_with_gt_t and recall_with_gt_R (percent of n_with_estimate); None where there is no estimate.
+    recall_with_gt_t, recall_with_gt_R and flipped_pct (percent of n_with_estimate); None where there is
+    no estimate.
     """
     per_object = {
         str(obj_id): _summary([e for e in errors if e.obj_id == obj_id], n)
@@ -103,9 +109,10 @@ def format_breakdown(summary: dict[str, Any]) -> str:
         return "-" if v is None else format(v, fmt)
 
     rows = [f"{'obj':>5} {'with est':>8} {'lateral/d':>9} {'depth/d':>8} {'rot deg':>8} "
-            f"{'ADD|gt t %':>10} {'ADD|gt R %':>10}"]
+            f"{'ADD|gt t %':>10} {'ADD|gt R %':>10} {'flipped %':>9}"]
     for name, s in [*summary["per_object"].items(), ("all", summary["all"])]:
         rows.append(f"{name:>5} {s['n_with_estimate']:>8} {cell(s['median_lateral_d'], '.3f'):>9} "
                     f"{cell(s['median_depth_d'], '.3f'):>8} {cell(s['median_rotation_deg'], '.1f'):>8} "
-                    f"{cell(s['recall_with_gt_t'], '.2f'):>10} {cell(s['recall_with_gt_R'], '.2f'):>10}")
+                    f"{cell(s['recall_with_gt_t'], '.2f'):>10} {cell(s['recall_with_gt_R'], '.2f'):>10} "
+                    f"{cell(s['flipped_pct'], '.2f'):>9}")
     return "\n".join(rows)

@@ -75,8 +75,18 @@ def test_summaries_give_medians_and_recalls_per_object_and_overall(plain, symmet
     assert two["median_rotation_deg"] == pytest.approx(90.0) and two["recall_with_gt_t"] == 0.0
     assert s["all"]["n_targets"] == 5 and s["all"]["n_with_estimate"] == 4
     assert s["all"]["recall_with_gt_R"] == 75.0
+    assert one["flipped_pct"] == 0.0 and two["flipped_pct"] == 0.0  # 90 degrees is not beyond FLIP_DEG
     table = format_breakdown(s)
     assert table.splitlines()[-1].split()[0] == "all" and len(table.splitlines()) == 4
+
+
+def test_flips_count_past_90_degrees_after_the_symmetries(plain, symmetric):
+    turns = (10, 95, 180, 120)  # about z; the symmetric box is the same object turned by 180
+    s = summarize([pose_errors(o, rot_z(a), T_GT, np.eye(3), T_GT) for o in (plain, symmetric) for a in turns],
+                  {1: 5, 2: 4})
+    assert s["per_object"]["1"]["flipped_pct"] == 75.0  # 95, 180 and 120 degrees
+    assert s["per_object"]["2"]["flipped_pct"] == 0.0  # 10, 85, 0 and 60 degrees from a symmetric pose
+    assert s["all"]["flipped_pct"] == 37.5 and "flipped" in format_breakdown(s)
 
 
 def test_an_object_without_an_estimate_has_no_medians(plain):

@@ -16,7 +16,7 @@ from pvit6d.evaluate import main as evaluate_main
 from pvit6d.scoring import score_results
 
 BREAKDOWN_KEYS = {"n_targets", "n_with_estimate", "median_lateral_d", "median_depth_d", "median_rotation_deg",
-                  "recall_with_gt_t", "recall_with_gt_R"}
+                  "recall_with_gt_t", "recall_with_gt_R", "flipped_pct"}
 
 
 @pytest.fixture(scope="module")
@@ -65,3 +65,4 @@ def test_the_error_breakdown_covers_every_target(evaluated):
         assert entry["median_lateral_d"] >= 0 and entry["median_depth_d"] >= 0
         assert 0 <= entry["median_rotation_deg"] <= 180
         assert 0 <= entry["recall_with_gt_t"] <= 100 and 0 <= entry["recall_with_gt_R"] <= 100
+        assert 0 <= entry["flipped_pct"] <= 100
