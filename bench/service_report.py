@@ -12,6 +12,12 @@ from bench.md_section import replace_section
 
 BEGIN, END = "<!-- service-bench:begin -->", "<!-- service-bench:end -->"
 TARGETS = {"service_vs_engine": 0.9, "service_vs_litserve": 1.0}  # RoIs/s ratios the service must reach
+# the names of the targets in targets_met (and the result JSON); the Markdown table looks them up
+REST_VS_ENGINE = f"service >= {TARGETS['service_vs_engine']}x engine only (REST)"
+GRPC_VS_ENGINE = f"service >= {TARGETS['service_vs_engine']}x engine only (gRPC)"
+REST_VS_LITSERVE = f"service >= {TARGETS['service_vs_litserve']}x LitServe RoIs/s (REST)"
+P99_VS_LITSERVE = "service p99 <= LitServe p99 at 70 % of capacity (REST)"
+BATCHING_REST, BATCHING_GRPC = "batching raises RoIs/s (REST)", "batching raises RoIs/s (gRPC)"
 
 
 def median(values: list[float]) -> float:
@@ -23,14 +29,14 @@ def median(values: list[float]) -> float:
 def targets_met(r: dict[str, Any]) -> dict[str, bool]:
     """Each target of the issue, met or not, from the ratios of one run."""
     engine, peer = TARGETS["service_vs_engine"], TARGETS["service_vs_litserve"]
-    met = {f"service >= {engine}x engine only (REST)": r["service_rest_vs_engine"] >= engine,
-           f"service >= {engine}x engine only (gRPC)": r["service_grpc_vs_engine"] >= engine,
-           "batching raises RoIs/s (REST)": r["service_rest_batching_on_vs_off"] > 1.0,
-           "batching raises RoIs/s (gRPC)": r["service_grpc_batching_on_vs_off"] > 1.0}
+    met = {REST_VS_ENGINE: r["service_rest_vs_engine"] >= engine,
+           GRPC_VS_ENGINE: r["service_grpc_vs_engine"] >= engine,
+           BATCHING_REST: r["service_rest_batching_on_vs_off"] > 1.0,
+           BATCHING_GRPC: r["service_grpc_batching_on_vs_off"] > 1.0}
     if "service_rest_vs_litserve" in r:
-        met[f"service >= {peer}x LitServe RoIs/s (REST)"] = r["service_rest_vs_litserve"] >= peer
+        met[REST_VS_LITSERVE] = r["service_rest_vs_litserve"] >= peer
     if "p99_service_rest_over_litserve" in r:
-        met["service p99 <= LitServe p99 at 70 % of capacity (REST)"] = r["p99_service_rest_over_litserve"] <= 1.0
+        met[P99_VS_LITSERVE] = r["p99_service_rest_over_litserve"] <= 1.0
     return met
 
 
@@ -136,23 +142,23 @@ def markdown(result: dict[str, Any], plots: list[Path], md_dir: Path) -> str:
         lines.append(f"| {label} | {value} | {target} | {'yes' if met.get(key) else '**no**'} |")
 
     row(f"service REST at saturation / engine only at batch {s['max_batch_rois']} (median of paired rounds)",
-        f"{r['service_rest_vs_engine']:.2f}", f">= {engine}", f"service >= {engine}x engine only (REST)")
+        f"{r['service_rest_vs_engine']:.2f}", f">= {engine}", REST_VS_ENGINE)
     row("service gRPC at saturation / engine only", f"{r['service_grpc_vs_engine']:.2f}", f">= {engine}",
-        f"service >= {engine}x engine only (gRPC)")
+        GRPC_VS_ENGINE)
     if "service_rest_vs_litserve" in r:
         row("service REST / LitServe, RoIs/s at saturation", f"{r['service_rest_vs_litserve']:.2f}", f">= {peer}",
-            f"service >= {peer}x LitServe RoIs/s (REST)")
+            REST_VS_LITSERVE)
     if "p99_service_rest_over_litserve" in r:
         p = r["p99_at_70pct_ms"]
         row(f"p99 at 70 % of capacity ({result['seventy_rois_per_s']:.0f} RoIs/s): service REST / LitServe, median "
             "of the per-round ratios",
             f"{r['p99_service_rest_over_litserve']:.2f} (medians of the p99s: {p['service_rest']:.0f} / "
             f"{p['litserve']:.0f} ms)",
-            "<= 1.0", "service p99 <= LitServe p99 at 70 % of capacity (REST)")
+            "<= 1.0", P99_VS_LITSERVE)
     row("batching on / off, REST", f"{r['service_rest_batching_on_vs_off']:.2f}", "> 1",
-        "batching raises RoIs/s (REST)")
+        BATCHING_REST)
     row("batching on / off, gRPC", f"{r['service_grpc_batching_on_vs_off']:.2f}", "> 1",
-        "batching raises RoIs/s (gRPC)")
+        BATCHING_GRPC)
     paired, p99r = result["paired_rounds"], result["p99_rounds_at_70pct_ms"]
     n = len(paired["engine"])
     lines += ["", f"### Paired rounds ({n})", "",

@@ -73,7 +73,7 @@ def _summary(errors: Sequence[PoseErrors], n_targets: int) -> dict[str, Any]:
     def median(values: list[float]) -> float | None:
         return round(float(np.median(values)), 4) if values else None
 
-    def recall(flags: list[bool]) -> float | None:
+    def percent(flags: list[bool]) -> float | None:
         return round(100.0 * sum(flags) / n, 2) if n else None
 
     return {
@@ -82,9 +82,9 @@ def _summary(errors: Sequence[PoseErrors], n_targets: int) -> dict[str, Any]:
         "median_lateral_d": median([e.lateral_d for e in errors]),
         "median_depth_d": median([e.depth_d for e in errors]),
         "median_rotation_deg": median([e.rotation_deg for e in errors]),
-        "recall_with_gt_t": recall([e.passes_with_gt_t for e in errors]),
-        "recall_with_gt_R": recall([e.passes_with_gt_R for e in errors]),
-        "flipped_pct": recall([e.rotation_deg > FLIP_DEG for e in errors]),
+        "recall_with_gt_t": percent([e.passes_with_gt_t for e in errors]),
+        "recall_with_gt_R": percent([e.passes_with_gt_R for e in errors]),
+        "flipped_pct": percent([e.rotation_deg > FLIP_DEG for e in errors]),
     }
 
 

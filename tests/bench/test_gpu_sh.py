@@ -12,6 +12,8 @@ from pathlib import Path
 
 import pytest
 
+from bench.service_report import BEGIN, END
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -43,7 +45,7 @@ def test_gpu_sh_runs_in_its_reduced_cpu_mode_and_writes_every_figure(tmp_path):
 
     # the report of that run: its BENCHMARKS.md section and plots, rebuilt from service.json alone
     md, plots = tmp_path / "BENCHMARKS.md", tmp_path / "plots"
-    md.write_text("# before\n<!-- service-bench:begin -->\nold\n<!-- service-bench:end -->\n# after\n")
+    md.write_text(f"# before\n{BEGIN}\nold\n{END}\n# after\n")
     proc = subprocess.run([sys.executable, str(REPO / "bench" / "service.py"), "--from-json",
                            str(out / "service.json"), "--write-md", str(md), "--plots-dir", str(plots)],
                           cwd=tmp_path, capture_output=True, text=True, timeout=120)
