@@ -39,11 +39,11 @@ venv: $(STAMP)
 
 # torch 2.14.1 + torchvision 0.29.1: timm (a test/bench dependency) needs torchvision, and this pair
 # installs from the local disk here; the CPU-only torch 2.13.0 is enough for serving alone.
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml requirements-dev.lock
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
-	$(PY) -m pip install -q torch==2.14.1 torchvision==0.29.1
-	$(PY) -m pip install -q -e '.[train,render,bench,test]'
+	$(PY) -m pip install -q -c requirements-dev.lock torch==2.14.1 torchvision==0.29.1
+	$(PY) -m pip install -q -c requirements-dev.lock -e '.[train,render,bench,test]'
 	touch $@
 
 system-deps:

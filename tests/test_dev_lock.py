@@ -1,0 +1,54 @@
+"""requirements-dev.lock pins the development install: the venv that `make venv` builds (and that runs
+these tests) must hold exactly the locked versions, and nothing the lock does not name."""
+
+from __future__ import annotations
+
+import re
+import sys
+from importlib import metadata
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+LOCK = REPO / "requirements-dev.lock"
+UNPINNED = {"pip", "setuptools", "wheel", "pvit6d"}  # pip freeze leaves these out; pvit6d is the project
+
+
+def _canonical(name: str) -> str:
+    return re.sub(r"[-_.]+", "-", name).lower()
+
+
+def read_lock(path: Path) -> dict[str, str]:
+    """{canonical name: version} of a `name==version` file; comments and blank lines ignored."""
+    pins: dict[str, str] = {}
+    for n, raw in enumerate(path.read_text().splitlines(), 1):
+        line = raw.split("#", 1)[0].strip()
+        if not line:
+            continue
+        m = re.fullmatch(r"([A-Za-z0-9][A-Za-z0-9._-]*)==([^=\s]+)", line)
+        assert m, f"{path.name}:{n}: expected 'name==version', got {raw!r}"
+        name = _canonical(m.group(1))
+        assert name not in pins, f"{path.name}:{n}: {m.group(1)} pinned twice"
+        pins[name] = m.group(2)
+    return pins
+
+
+def test_the_lock_is_well_formed_and_pins_the_model_stack():
+    pins = read_lock(LOCK)
+    for name in ("torch", "torchvision", "numpy", "opencv-python-headless", "trimesh", "pyrender-maintained"):
+        assert name in pins, f"{name} is not pinned in {LOCK.name}"
+    assert pins["torch"] == "2.14.1", "the Makefile installs torch 2.14.1; the lock must agree"
+
+
+@pytest.mark.skipif(Path(sys.prefix).resolve() != (REPO / ".venv").resolve(),
+                    reason="only the venv that `make venv` builds from the lock is checked against it")
+def test_the_running_venv_holds_exactly_the_locked_versions():
+    pins = read_lock(LOCK)
+    installed = {_canonical(d.metadata["Name"]): d.version for d in metadata.distributions()}
+    wrong = {n: (v, pins[n]) for n, v in installed.items() if n in pins and pins[n] != v}
+    unlocked = sorted(n for n in installed if n not in pins and n not in UNPINNED)
+    missing = sorted(n for n in pins if n not in installed)
+    assert not wrong, f"installed vs locked versions differ: {wrong}"
+    assert not unlocked, f"installed but not in {LOCK.name}: {unlocked}"
+    assert not missing, f"locked but not installed: {missing}"
