@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import re
 import sys
+import sysconfig
 from importlib import metadata
 from pathlib import Path
 
@@ -45,7 +46,10 @@ def test_the_lock_is_well_formed_and_pins_the_model_stack():
                     reason="only the venv that `make venv` builds from the lock is checked against it")
 def test_the_running_venv_holds_exactly_the_locked_versions():
     pins = read_lock(LOCK)
-    installed = {_canonical(d.metadata["Name"]): d.version for d in metadata.distributions()}
+    # site-packages only: sys.path can also hold vendored copies (setuptools puts its _vendor/ there once
+    # imported), which are not what pip installed.
+    site = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
+    installed = {_canonical(d.metadata["Name"]): d.version for d in metadata.distributions(path=site)}
     wrong = {n: (v, pins[n]) for n, v in installed.items() if n in pins and pins[n] != v}
     unlocked = sorted(n for n in installed if n not in pins and n not in UNPINNED)
     missing = sorted(n for n in pins if n not in installed)
