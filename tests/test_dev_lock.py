@@ -3,7 +3,6 @@ these tests) must hold exactly the locked versions, and nothing the lock does no
 
 from __future__ import annotations
 
-import re
 import sys
 import sysconfig
 from importlib import metadata
@@ -11,32 +10,15 @@ from pathlib import Path
 
 import pytest
 
+from tests.deploy import lockfile
+
 REPO = Path(__file__).resolve().parents[1]
 LOCK = REPO / "requirements-dev.lock"
 UNPINNED = {"pip", "setuptools", "wheel", "pvit6d"}  # pip freeze leaves these out; pvit6d is the project
 
 
-def _canonical(name: str) -> str:
-    return re.sub(r"[-_.]+", "-", name).lower()
-
-
-def read_lock(path: Path) -> dict[str, str]:
-    """{canonical name: version} of a `name==version` file; comments and blank lines ignored."""
-    pins: dict[str, str] = {}
-    for n, raw in enumerate(path.read_text().splitlines(), 1):
-        line = raw.split("#", 1)[0].strip()
-        if not line:
-            continue
-        m = re.fullmatch(r"([A-Za-z0-9][A-Za-z0-9._-]*)==([^=\s]+)", line)
-        assert m, f"{path.name}:{n}: expected 'name==version', got {raw!r}"
-        name = _canonical(m.group(1))
-        assert name not in pins, f"{path.name}:{n}: {m.group(1)} pinned twice"
-        pins[name] = m.group(2)
-    return pins
-
-
 def test_the_lock_is_well_formed_and_pins_the_model_stack():
-    pins = read_lock(LOCK)
+    pins = lockfile.pins(LOCK)
     for name in ("torch", "torchvision", "numpy", "opencv-python-headless", "trimesh", "pyrender-maintained"):
         assert name in pins, f"{name} is not pinned in {LOCK.name}"
     assert pins["torch"] == "2.14.1", "the Makefile installs torch 2.14.1; the lock must agree"
@@ -45,11 +27,11 @@ def test_the_lock_is_well_formed_and_pins_the_model_stack():
 @pytest.mark.skipif(Path(sys.prefix).resolve() != (REPO / ".venv").resolve(),
                     reason="only the venv that `make venv` builds from the lock is checked against it")
 def test_the_running_venv_holds_exactly_the_locked_versions():
-    pins = read_lock(LOCK)
+    pins = lockfile.pins(LOCK)
     # site-packages only: sys.path can also hold vendored copies (setuptools puts its _vendor/ there once
     # imported), which are not what pip installed.
     site = sorted({sysconfig.get_paths()["purelib"], sysconfig.get_paths()["platlib"]})
-    installed = {_canonical(d.metadata["Name"]): d.version for d in metadata.distributions(path=site)}
+    installed = {lockfile.normalise(d.metadata["Name"]): d.version for d in metadata.distributions(path=site)}
     wrong = {n: (v, pins[n]) for n, v in installed.items() if n in pins and pins[n] != v}
     unlocked = sorted(n for n in installed if n not in pins and n not in UNPINNED)
     missing = sorted(n for n in pins if n not in installed)

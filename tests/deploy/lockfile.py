@@ -1,4 +1,5 @@
-"""Reading deploy/requirements*.lock: `name==version` lines, names normalised as pip does."""
+"""Reading the lock files (deploy/requirements*.lock, requirements-dev.lock): `name==version` lines,
+names normalised as pip does."""
 
 from __future__ import annotations
 
