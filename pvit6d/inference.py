@@ -3,7 +3,10 @@
 Two steps, so a server can batch RoIs of many requests into one forward pass:
   prepare(image, cam_K, detections) -> RoIInputs (one per usable detection) + Rejections
   predict(rois)                      -> PoseEstimates, one per RoI, same order
-`estimate` does both for one image. On CUDA the image is uploaded once and all its RoIs are cropped
+`estimate` does both for one image. `predict` ends with the box fit (geometry/box_fit.py) unless the
+estimator is made with box_fit=None: the translation is moved toward the one that makes the projected
+object fit its detection box, which helps with tight boxes (the default evaluation's visible boxes) and
+less, or not at all, with loose ones. On CUDA the image is uploaded once and all its RoIs are cropped
 on the GPU; on the CPU each RoI is cropped with cv2.warpAffine. Both follow geometry/roi.py.
 """
 
@@ -18,6 +21,8 @@ import numpy as np
 import torch
 
 from pvit6d.device import resolve_device, resolve_dtype
+from pvit6d.geometry.allocentric import allocentric_to_egocentric, egocentric_to_allocentric
+from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT, BoxFit, fit_translation_to_box
 from pvit6d.geometry.camera import InvalidIntrinsicsError, check_intrinsics
 from pvit6d.geometry.roi import (
     InvalidBoxError,
@@ -75,6 +80,8 @@ class RoIInput:
     center: tuple[float, float]  # RoI centre, px
     side: float  # RoI side, px
     focal: float  # SIZP focal length, px
+    bbox: tuple[float, float, float, float]  # the detection box x, y, w, h, px
+    image_size: tuple[int, int]  # width, height of the full image, px
 
 
 @dataclass(frozen=True)
@@ -94,7 +101,10 @@ class PoseEstimate:
 class PoseEstimator:
     """Runs a PViT-6D checkpoint. Not thread-safe: give it one worker thread (the service's engine)."""
 
-    def __init__(self, checkpoint: Checkpoint, device: str = "auto", precision: str = "auto") -> None:
+    def __init__(
+        self, checkpoint: Checkpoint, device: str = "auto", precision: str = "auto",
+        box_fit: BoxFit | None = DEFAULT_BOX_FIT,
+    ) -> None:
         self.checkpoint = checkpoint
         self.device = resolve_device(device)
         self.dtype = resolve_dtype(self.device, precision)
@@ -107,19 +117,22 @@ class PoseEstimator:
         self._mean = torch.tensor(pre.mean, device=self.device).view(3, 1, 1) * 255.0
         self._std = torch.tensor(pre.std, device=self.device).view(3, 1, 1) * 255.0
         self._diameters = torch.tensor([o.diameter for o in self.objects], dtype=torch.float64)
+        self.box_fit = box_fit
+        self._hull, self._hull_valid = _padded_hull_points(self.objects)
         self._z_mode = cfg.z_mode
         self._allocentric = cfg.allocentric
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | Path | None = None, device: str = "auto", precision: str = "auto"
+        cls, path: str | Path | None = None, device: str = "auto", precision: str = "auto",
+        box_fit: BoxFit | None = DEFAULT_BOX_FIT,
     ) -> PoseEstimator:
-        """Load a checkpoint folder; None means the bundled default model."""
+        """Load a checkpoint folder; None means the bundled default model. box_fit None: no box fit."""
         if path is None:
             path = DEFAULT_CHECKPOINT
             if not (path / "model.json").is_file():
                 raise FileNotFoundError(f"no model yet: the bundled default model is missing at {path}")
-        return cls(load_checkpoint(path), device=device, precision=precision)
+        return cls(load_checkpoint(path), device=device, precision=precision, box_fit=box_fit)
 
     @property
     def model_info(self) -> dict[str, Any]:
@@ -136,6 +149,10 @@ class PoseEstimator:
             "weights_sha256": self.checkpoint.sidecar["weights"]["sha256"],
             "device": str(self.device),
             "precision": "bf16" if self.dtype == torch.bfloat16 else "fp32",
+            "box_fit": None if self.box_fit is None else {
+                "weight": self.box_fit.weight, "aspect_tolerance": self.box_fit.aspect_tolerance,
+                "objects_without_hull": [o.obj_id for o in self.objects if o.hull_points is None],
+            },
         }
 
     # -- prepare -----------------------------------------------------------------------------
@@ -180,6 +197,7 @@ class PoseEstimator:
 
         S = self.input_size
         geo = []
+        size = (int(W), int(H))
         for _, _, bbox in accepted:
             center, side = roi_from_bbox(bbox, self.roi_scale)
             geo.append((center, float(side), float(sizp_focal(K, bbox[2:])), crop_affine(center, side, S)))
@@ -200,8 +218,10 @@ class PoseEstimator:
                 center=(float(center[0]), float(center[1])),
                 side=side,
                 focal=focal,
+                bbox=(float(bbox[0]), float(bbox[1]), float(bbox[2]), float(bbox[3])),
+                image_size=size,
             )
-            for k, ((i, det, _), (center, side, focal, _)) in enumerate(zip(accepted, geo, strict=True))
+            for k, ((i, det, bbox), (center, side, focal, _)) in enumerate(zip(accepted, geo, strict=True))
         ]
         return rois, rejected
 
@@ -224,6 +244,8 @@ class PoseEstimator:
         R, t = decode_poses(
             out.rot6d.float().cpu(), out.gamma.float().cpu(), geometry, self.input_size, self._z_mode, self._allocentric
         )
+        if self.box_fit is not None:
+            R, t = self._fit_to_boxes(R, t, rois, obj_index.cpu())
         q = matrix_to_quaternion(R)
         scores = torch.sigmoid(out.conf_logits.float()).cpu()
         best = scores.argmax(dim=1)
@@ -244,6 +266,24 @@ class PoseEstimator:
             )
         return results
 
+    def _fit_to_boxes(
+        self, R: torch.Tensor, t: torch.Tensor, rois: Sequence[RoIInput], obj_index: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """The box fit of R (B, 3, 3), t (B, 3) mm; an allocentric rotation turns with the new t."""
+        assert self.box_fit is not None
+        t_fit = fit_translation_to_box(
+            R, t,
+            cam_K=torch.from_numpy(np.stack([r.cam_K for r in rois])),
+            bbox=torch.tensor([r.bbox for r in rois], dtype=torch.float64),
+            image_size=torch.tensor([r.image_size for r in rois], dtype=torch.float64),
+            points=self._hull[obj_index],
+            valid=self._hull_valid[obj_index],
+            fit=self.box_fit,
+        )
+        if self._allocentric:  # the network saw the object's appearance, which moves with its ray
+            R = allocentric_to_egocentric(egocentric_to_allocentric(R, t), t_fit)
+        return R, t_fit
+
     def estimate(
         self, image: np.ndarray, cam_K: Any, detections: Sequence[Detection]
     ) -> tuple[list[PoseEstimate], list[Rejection]]:
@@ -259,3 +299,16 @@ class PoseEstimator:
         rois, _ = self.prepare(image, K, [det])
         for n in batch_sizes:
             self.predict(rois * n)
+
+
+def _padded_hull_points(objects: ObjectRegistry) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per class, its hull points padded to one length: (C, N, 3) float64 mm and a (C, N) validity mask
+    (all False for an object saved without hull points, which the box fit then leaves as it is)."""
+    hulls = [np.zeros((0, 3)) if o.hull_points is None else o.hull_points for o in objects]
+    n = max(1, max(len(h) for h in hulls))
+    points = torch.zeros((len(hulls), n, 3), dtype=torch.float64)
+    valid = torch.zeros((len(hulls), n), dtype=torch.bool)
+    for c, h in enumerate(hulls):
+        points[c, : len(h)] = torch.tensor(np.asarray(h, np.float64))
+        valid[c, : len(h)] = True
+    return points, valid

@@ -29,6 +29,8 @@ MIN_DIAMETER_MM = 1.0
 MAX_DIAMETER_MM = 10_000.0
 DIAMETER_TOLERANCE = 0.10
 """Relative disagreement allowed between the mesh's diameter and models_info.json's."""
+HULL_DIRECTIONS = 256
+"""Directions along which each object's extreme vertex is kept for the box fit (`hull_points`)."""
 
 ContinuousSymmetry = tuple[tuple[float, float, float], tuple[float, float, float]]
 """(axis (3,), offset (3,) mm) of a continuous rotational symmetry, as in models_info.json."""
@@ -85,6 +87,8 @@ class ObjectInfo:
     points (P, 3) float32: uniformly sampled surface points (for losses), or None.
     vertices (V, 3) float64: the mesh vertices as stored in the PLY (the point set the BOP toolkit
     evaluates ADD/ADD-S on), or None.
+    hull_points (H, 3) float64: at most HULL_DIRECTIONS extreme vertices of the mesh, whose projection
+    bounds the object's (geometry/box_fit.py), or None. Saved with checkpoints (`to_metadata`).
     """
 
     obj_id: int
@@ -96,6 +100,7 @@ class ObjectInfo:
     symmetries_continuous: tuple[ContinuousSymmetry, ...] = ()
     points: np.ndarray | None = field(default=None, repr=False)
     vertices: np.ndarray | None = field(default=None, repr=False)
+    hull_points: np.ndarray | None = field(default=None, repr=False)
     mesh_path: Path | None = None
     sym_R: np.ndarray = field(init=False, repr=False)
     sym_t: np.ndarray = field(init=False, repr=False)
@@ -112,7 +117,7 @@ class ObjectInfo:
             raise ModelsInfoError(
                 f"{where}: extent (size_x, size_y, size_z) must be positive, got {self.extent.tolist()}"
             )
-        for name in ("points", "vertices"):
+        for name in ("points", "vertices", "hull_points"):
             pts = getattr(self, name)
             if pts is not None:
                 dtype = np.float32 if name == "points" else np.float64
@@ -188,8 +193,10 @@ class ObjectInfo:
         return info
 
     def to_metadata(self) -> dict[str, Any]:
-        """JSON-serialisable: id, name, diameter, extent, box_min, symmetries_discrete/continuous."""
+        """JSON-serialisable: id, name, diameter, extent, box_min, symmetries_discrete/continuous and,
+        where known, hull_points (mm, rounded to 0.01)."""
         info = self.model_info()
+        hull = {} if self.hull_points is None else {"hull_points": np.round(self.hull_points, 2).tolist()}
         return {
             "id": self.obj_id,
             "name": self.name,
@@ -198,11 +205,14 @@ class ObjectInfo:
             "box_min": self.box_min.tolist(),
             "symmetries_discrete": info.get("symmetries_discrete", []),
             "symmetries_continuous": info.get("symmetries_continuous", []),
+            **hull,
         }
 
     @classmethod
     def from_metadata(cls, meta: Mapping[str, Any], **kwargs: Any) -> ObjectInfo:
         """Inverse of `to_metadata` (points and vertices None unless passed in kwargs)."""
+        if "hull_points" in meta and "hull_points" not in kwargs:
+            kwargs = {**kwargs, "hull_points": meta["hull_points"]}
         try:
             obj_id = meta["id"]
             box_min, extent = meta["box_min"], meta["extent"]
@@ -259,13 +269,36 @@ def load_mesh(path: Path) -> trimesh.Trimesh:
     return mesh
 
 
-def mesh_diameter(vertices: np.ndarray) -> float:
-    """Largest distance between two vertices (mm); only convex-hull vertices can realise it."""
+def convex_hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """(H, 3) float64: the vertices of the convex hull of a point set (V, 3) (all of them if V < 5)."""
     v = np.asarray(vertices, dtype=np.float64)
     if len(v) >= 5:
         # "QJ" joggles the input so that flat or degenerate point sets still have a hull
         v = v[ConvexHull(v, qhull_options="QJ").vertices]
+    return v
+
+
+def mesh_diameter(vertices: np.ndarray) -> float:
+    """Largest distance between two vertices (mm); only convex-hull vertices can realise it."""
+    v = convex_hull_vertices(vertices)
     return float(pdist(v).max()) if len(v) > 1 else 0.0
+
+
+def hull_points(vertices: np.ndarray, n_directions: int = HULL_DIRECTIONS) -> np.ndarray:
+    """(H, 3), H <= n_directions: the vertices of a point set (V, 3) farthest out along n_directions
+    directions spread evenly over the sphere (a Fibonacci lattice), in vertex order.
+
+    What bounds a projection is the object's extreme point along a direction (the normal of a plane
+    through the camera centre), so these points give the projected box of the whole mesh closely: within
+    1.5 % of its size for the LM-O meshes with 256 directions (tests/test_objects.py).
+    """
+    v = convex_hull_vertices(vertices)
+    i = np.arange(n_directions) + 0.5
+    polar, azimuth = np.arccos(1 - 2 * i / n_directions), np.pi * (1 + 5**0.5) * i
+    directions = np.stack(
+        [np.cos(azimuth) * np.sin(polar), np.sin(azimuth) * np.sin(polar), np.cos(polar)], 1
+    )  # (D, 3)
+    return v[np.unique(np.argmax((v - v.mean(0)) @ directions.T, axis=0))]
 
 
 def check_mesh_diameter(vertices: np.ndarray, diameter: float, path: Path) -> float:
@@ -309,7 +342,7 @@ def load_object(
     vertices = np.asarray(mesh.vertices, dtype=np.float64)
     check_mesh_diameter(vertices, base.diameter, path)
     points = sample_surface_points(mesh, n_points, seed + obj_id) if n_points > 0 else None
-    return replace(base, points=points, vertices=vertices, mesh_path=path)
+    return replace(base, points=points, vertices=vertices, hull_points=hull_points(vertices), mesh_path=path)
 
 
 class ObjectRegistry:

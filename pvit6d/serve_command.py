@@ -29,6 +29,7 @@ SERVE_FLAGS = {  # flag -> (settings field, type, help)
     "--max-wait-ms": ("max_wait_ms", float, "batching wait of the oldest RoI (default 5)"),
     "--max-queue-rois": ("max_queue_rois", int, "queue bound in RoIs (default 256)"),
     "--min-confidence": ("min_confidence", float, "default confidence threshold (default 0)"),
+    "--box-fit": ("box_fit", str, "true | false: fit each translation to its detection box (default true)"),
     "--log-level": ("log_level", str, "debug | info | warning | error"),
 }
 

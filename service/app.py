@@ -50,10 +50,12 @@ def estimator_loader(settings: ServiceSettings) -> Callable[[], Estimator]:
     """The default engine load: the checkpoint (or the bundled default model) on the settings' device."""
 
     def load() -> Estimator:
+        from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT
         from pvit6d.inference import PoseEstimator
 
         return PoseEstimator.from_checkpoint(settings.checkpoint, device=settings.device,
-                                             precision=settings.precision)
+                                             precision=settings.precision,
+                                             box_fit=DEFAULT_BOX_FIT if settings.box_fit else None)
 
     return load
 

@@ -56,6 +56,8 @@ class ServiceSettings(BaseSettings):
                               "the service not live")
 
     # -- results ------------------------------------------------------------------------------
+    box_fit: bool = Field(True, description="move each translation toward the one that makes the projected "
+                          "object fit its detection box (pvit6d/geometry/box_fit.py); turn off for loose boxes")
     min_confidence: float = Field(0.0, ge=0.0, le=1.0, description="default confidence threshold; a request "
                                   "may set its own")
 

@@ -42,6 +42,21 @@ def test_it_knows_the_lmo_objects_and_the_demo_parts(estimator, lmo_dir):
         assert estimator.objects[obj_id].symmetric == lmo[obj_id].symmetric
 
 
+def test_its_hull_points_are_those_of_the_meshes(estimator, lmo_dir, tmp_path):
+    """The box fit's points in model.json (added after training, TRAINING.md) are computed from the
+    LM-O meshes and the project's demo parts, to the 0.01 mm the sidecar keeps."""
+    from pvit6d.synth.demo_objects import write_demo_objects
+
+    meshes = ObjectRegistry.merge(
+        ObjectRegistry.from_models_dir(lmo_dir / "models", n_points=0),
+        ObjectRegistry.from_models_dir(write_demo_objects(tmp_path / "demo"), n_points=0),
+    )
+    for obj in estimator.objects:
+        assert obj.hull_points is not None, obj.obj_id
+        np.testing.assert_allclose(obj.hull_points, meshes[obj.obj_id].hull_points, atol=0.005 + 1e-9)
+    assert estimator.model_info["box_fit"]["objects_without_hull"] == []
+
+
 def test_depths_on_real_lmo_images_are_of_the_right_order(estimator, lmo_dir):
     """Millimetres, camera frame, SIZP decoding with the image's own K: from the ground-truth visible
     boxes the predicted depth is within a factor 1.5 of the true one for most objects (a unit or

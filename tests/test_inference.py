@@ -99,3 +99,52 @@ def test_missing_default_model_says_so(monkeypatch, tmp_path):
     monkeypatch.setattr(inference, "DEFAULT_CHECKPOINT", tmp_path / "none")
     with pytest.raises(FileNotFoundError, match="no model yet"):
         PoseEstimator.from_checkpoint(None)
+
+
+def _projected_size(estimator: PoseEstimator, pose) -> np.ndarray:
+    """(2,) width, height px of the projected hull points of the pose's object."""
+    X = estimator.objects[pose.detected_obj_id].hull_points @ pose.R.T + pose.t
+    uv = (X @ np.array(K).T)[:, :2] / X[:, 2:]
+    return uv.max(0) - uv.min(0)
+
+
+def test_the_box_fit_moves_the_network_translation_onto_its_box(estimator, image):
+    """Same checkpoint with and without the box fit: the fit keeps the allocentric rotation and the scores
+    the network predicted; at full weight the projected object then just contains its box's size."""
+    from pvit6d.geometry.allocentric import egocentric_to_allocentric
+    from pvit6d.geometry.box_fit import BoxFit
+
+    plain = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", box_fit=None)
+    full = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32",
+                         box_fit=BoxFit(weight=1.0, aspect_tolerance=1e6))
+    assert plain.model_info["box_fit"] is None and estimator.model_info["box_fit"]["weight"] == 0.7
+    dets = [Detection(1, (100.0, 120.0, 60.0, 40.0)), Detection(2, (300.0, 200.0, 50.0, 70.0))]
+    raw, _ = plain.estimate(image, K, dets)
+    for fit in (estimator, full):
+        fitted, _ = fit.estimate(image, K, dets)
+        for f, r in zip(fitted, raw, strict=True):
+            assert not np.allclose(f.t, r.t)
+            allo = [egocentric_to_allocentric(torch.tensor(p.R), torch.tensor(p.t)).numpy() for p in (f, r)]
+            assert np.allclose(allo[0], allo[1], atol=1e-9)
+            assert (f.confidence, f.obj_id) == (r.confidence, r.obj_id)
+    for f, r, d in zip(full.estimate(image, K, dets)[0], raw, dets, strict=True):
+        ratio = _projected_size(full, f) / np.array(d.bbox[2:])
+        before = _projected_size(plain, r) / np.array(d.bbox[2:])
+        assert abs(before.min() - 1.0) > 0.1  # the random network's depth is off
+        # (not exact: the rotation turns with the moved centre, and perspective)
+        assert ratio.min() == pytest.approx(1.0, abs=0.05) and ratio.max() >= 0.95
+
+
+def test_objects_saved_without_hull_points_are_left_as_the_network_put_them(tmp_path, image):
+    write_models(tmp_path / "models")
+    registry = ObjectRegistry.from_models_dir(tmp_path / "models")
+    meta = registry.to_metadata()
+    for m in meta:
+        m.pop("hull_points")  # a checkpoint of an older format
+    torch.manual_seed(0)
+    save_checkpoint(tmp_path / "ckpt", create_model("xxs", len(registry)), meta)
+    fit = PoseEstimator.from_checkpoint(tmp_path / "ckpt", device="cpu", precision="fp32")
+    plain = PoseEstimator.from_checkpoint(tmp_path / "ckpt", device="cpu", precision="fp32", box_fit=None)
+    assert fit.model_info["box_fit"]["objects_without_hull"] == [1, 2]
+    dets = [Detection(1, (100.0, 120.0, 60.0, 40.0))]
+    assert np.allclose(fit.estimate(image, K, dets)[0][0].t, plain.estimate(image, K, dets)[0][0].t)

@@ -9,11 +9,13 @@ import numpy as np
 import pytest
 
 from pvit6d.objects import (
+    HULL_DIRECTIONS,
     ModelsInfoError,
     ObjectInfo,
     ObjectRegistry,
     ObjectUnitsError,
     UnknownObjectError,
+    hull_points,
 )
 from tests.data.synthetic_bop import OBJ_EXTENTS, write_models
 
@@ -91,7 +93,7 @@ def test_points_are_on_the_surface_and_deterministic(tmp_path):
         assert abs(share - areas[2] / sum(areas.values())) < 0.08
 
 
-def test_metadata_round_trip_is_json_serialisable(tmp_path, lmo_registry):
+def test_metadata_round_trip_is_json_serialisable(tmp_path, lmo_dir, lmo_registry):
     meta = json.loads(json.dumps(lmo_registry.to_metadata()))
     assert [m["id"] for m in meta] == list(lmo_registry.ids)
     assert set(meta[0]) == {
@@ -102,6 +104,7 @@ def test_metadata_round_trip_is_json_serialisable(tmp_path, lmo_registry):
         "box_min",
         "symmetries_discrete",
         "symmetries_continuous",
+        "hull_points",
     }
     back = ObjectRegistry.from_metadata(meta)
     for a, b in zip(lmo_registry, back, strict=True):
@@ -110,6 +113,9 @@ def test_metadata_round_trip_is_json_serialisable(tmp_path, lmo_registry):
         np.testing.assert_array_equal(a.sym_R, b.sym_R)
         np.testing.assert_array_equal(a.sym_t, b.sym_t)
         assert b.points is None and b.vertices is None
+        np.testing.assert_allclose(b.hull_points, a.hull_points, atol=0.005)  # rounded to 0.01 mm
+    without_meshes = ObjectRegistry.from_models_dir(lmo_dir / "models", load_meshes=False)
+    assert "hull_points" not in without_meshes.to_metadata()[0]
     write_models(tmp_path)
     small = ObjectRegistry.from_models_dir(tmp_path, n_points=50)
     again = ObjectRegistry.from_metadata(small.to_metadata(), models_dir=tmp_path, n_points=50)
@@ -190,3 +196,34 @@ def test_malformed_models_info(tmp_path):
     (tmp_path / "models_info.json").write_text("{not json")
     with pytest.raises(ModelsInfoError, match="not valid JSON"):
         ObjectRegistry.from_models_dir(tmp_path)
+
+
+def _projected_box(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    X = points @ R.T + t
+    uv = X[:, :2] / X[:, 2:] * 572.0
+    return np.concatenate([uv.min(0), uv.max(0)])
+
+
+def test_hull_points_bound_the_projection_of_the_whole_mesh(lmo_registry):
+    """The box fit projects hull_points instead of the mesh: for random poses at LM-O distances the
+    projected box of those points is inside the mesh's and within 1.5 % of its size."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(0)
+    for obj in lmo_registry:
+        assert obj.hull_points is not None and 8 <= len(obj.hull_points) <= HULL_DIRECTIONS
+        for R in Rotation.random(20, random_state=rng).as_matrix():
+            t = np.array([rng.uniform(-100, 100), rng.uniform(-100, 100), rng.uniform(400, 1200)])
+            mesh_box, hull_box = _projected_box(obj.vertices, R, t), _projected_box(obj.hull_points, R, t)
+            assert np.all(hull_box[:2] >= mesh_box[:2] - 1e-9) and np.all(hull_box[2:] <= mesh_box[2:] + 1e-9)
+            size = (mesh_box[2:] - mesh_box[:2]).max()
+            assert np.abs(hull_box - mesh_box).max() < 0.015 * size, obj.obj_id
+
+
+def test_the_hull_points_of_a_box_are_its_corners():
+    corners = ObjectInfo.from_model_info(1, {"diameter": 10, "min_x": -3, "min_y": -2, "min_z": -1,
+                                             "size_x": 6, "size_y": 4, "size_z": 2}).box_corners
+    inner = np.random.default_rng(1).uniform(-0.9, 0.9, size=(500, 3))  # inside the box: never extreme
+    points = hull_points(np.concatenate([inner, corners]))
+    assert sorted(map(tuple, points)) == sorted(map(tuple, corners))
+    assert len(hull_points(np.random.default_rng(2).normal(size=(5000, 3)), n_directions=16)) <= 16

@@ -24,6 +24,8 @@ data:
   PVIT6D_RETRY_AFTER_S: "1"
   PVIT6D_WATCHDOG_S: "60"
   PVIT6D_MIN_CONFIDENCE: "0"
+  # Fits each translation to its detection box; "false" where the detector's boxes are loose.
+  PVIT6D_BOX_FIT: "true"
   PVIT6D_DRAIN_TIMEOUT_S: "30"
   # gRPC clients reconnect every 5 min (GOAWAY), so that their connections spread over new replicas.
   PVIT6D_GRPC_MAX_CONNECTION_AGE_S: "300"

@@ -90,3 +90,13 @@ def test_unknown_variables_are_reported_and_nothing_is_built_at_import():
     env = {"PVIT6D_HTTP_PORT": "1", "PVIT6D_MAX_BATCH_ROI": "3", "PVIT6D_LMO_DIR": "/x", "OTHER": "1"}
     assert unknown_environment_settings(env) == ["PVIT6D_MAX_BATCH_ROI"]
     assert not any(isinstance(v, ServiceSettings) for v in vars(settings_module).values())
+
+
+def test_box_fit_is_on_unless_turned_off(monkeypatch):
+    """PVIT6D_BOX_FIT reaches the estimator the service loads (the bundled model)."""
+    from service.app import estimator_loader
+
+    assert estimator_loader(load_settings())().box_fit is not None
+    monkeypatch.setenv("PVIT6D_BOX_FIT", "false")
+    settings = load_settings()
+    assert settings.box_fit is False and estimator_loader(settings)().box_fit is None
