@@ -1,11 +1,12 @@
 """Box fit: move the network's translation so the projected object fits its detection box (torch, batched).
 
-The network is trained on jittered boxes (scale 10 %, shift 15 %), so it cannot rely on the box's size
-and reads depth from the crop's content alone. A tight box, such as one made from a visible mask, holds
-more: with the estimated rotation R and the object's convex-hull points, the projected box of the object
-at depth z has a size that scales as 1/z. Per RoI, with the network's pose (R, t):
+The network is trained on jittered boxes (the bundled model: scale 10 %, shift 15 %), so it cannot rely
+on the box's size and reads depth from the crop's content alone. A tight box, such as one made from a
+visible mask, holds more: with the estimated rotation R and the object's extreme vertices
+(ObjectInfo.hull_points), the projected box of the object at depth z has a size that scales as 1/z. Per
+RoI, with the network's pose (R, t):
 
-1. Project the hull points at (R, t); per image axis a (x, y), k_a = projected size / box size is the
+1. Project those points at (R, t); per image axis a (x, y), k_a = projected size / box size is the
    factor by which t_z would have to grow for the projection to fill the box along a.
 2. Occlusion only shrinks a visible box, so the axis with the smaller k_a is the less truncated one:
    k = min(k_x, k_y). An axis whose box touches the image border is cut by it and not used; with both cut
@@ -66,7 +67,7 @@ def fit_translation_to_box(
     """The refined translation (B, 3) mm, float64 (see the module docstring).
 
     R (B, 3, 3) model -> camera; t (B, 3) mm; cam_K (B, 3, 3) px; bbox (B, 4) x, y, w, h px;
-    image_size (B, 2) width, height px; points (B, N, 3) mm, model frame (convex-hull points, padded);
+    image_size (B, 2) width, height px; points (B, N, 3) mm, model frame (hull_points, padded);
     valid (B, N) bool, False for padding. A RoI without any valid point keeps its t.
     """
     R, t, cam_K, bbox, image_size, points = (
