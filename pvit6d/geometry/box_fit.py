@@ -19,7 +19,7 @@ RoI, with the network's pose (R, t):
    else pushed by the part of the box that sticks out on a side not cut by the border.
 5. t is back-projected from the new centre and depth; the caller turns an allocentric rotation with it.
 
-The defaults (weight 0.7, aspect_tolerance 0.1) were chosen on renderings with new seeds (not the
+The defaults (weight 0.7, aspect_tolerance 0.15) were chosen on renderings with new seeds (not the
 held-out test sets, not the real images); TRAINING.md has the figures, with loose (jittered) boxes too,
 where the fit helps less or hurts.
 """
@@ -42,7 +42,7 @@ class BoxFit:
     projection contains the box); an estimator made with box_fit=None does no fit at all."""
 
     weight: float = 0.7
-    aspect_tolerance: float = 0.1
+    aspect_tolerance: float = 0.15
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.weight <= 1.0:
