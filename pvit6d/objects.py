@@ -210,7 +210,8 @@ class ObjectInfo:
 
     @classmethod
     def from_metadata(cls, meta: Mapping[str, Any], **kwargs: Any) -> ObjectInfo:
-        """Inverse of `to_metadata` (points and vertices None unless passed in kwargs)."""
+        """Inverse of `to_metadata` (hull_points read back where saved; points and vertices None unless
+        passed in kwargs)."""
         if "hull_points" in meta and "hull_points" not in kwargs:
             kwargs = {**kwargs, "hull_points": meta["hull_points"]}
         try:
