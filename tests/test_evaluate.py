@@ -66,3 +66,17 @@ def test_the_error_breakdown_covers_every_target(evaluated):
         assert 0 <= entry["median_rotation_deg"] <= 180
         assert 0 <= entry["recall_with_gt_t"] <= 100 and 0 <= entry["recall_with_gt_R"] <= 100
         assert 0 <= entry["flipped_pct"] <= 100
+
+
+def test_no_box_fit_evaluates_the_network_alone(evaluated, lmo_dir):
+    """The default run fits each translation to its box (model.box_fit reported); --no-box-fit does not,
+    and its scores differ (the box fit moves the translations, tests/geometry/test_box_fit.py)."""
+    result, _ = evaluated
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert evaluate_main([str(lmo_dir), "--json", "--device", "cpu", "--no-box-fit"]) == 0
+    plain = json.loads(buf.getvalue())
+    assert result["model"]["box_fit"]["weight"] > 0 and plain["model"]["box_fit"] is None
+    assert plain["n_targets"] == result["n_targets"]
+    assert (plain["mean_auc_add_s"], plain["error_breakdown"]["all"]["median_depth_d"]) != (
+        result["mean_auc_add_s"], result["error_breakdown"]["all"]["median_depth_d"])
