@@ -234,18 +234,19 @@ class PoseEstimator:
         images = torch.stack([r.crop for r in rois]).to(self.device, self.dtype)
         obj_index = torch.tensor([r.obj_index for r in rois], dtype=torch.int64, device=self.device)
         out = self.model(images, obj_index)
+        obj_index = obj_index.cpu()
         geometry = CropGeometry(
             cam_K=torch.from_numpy(np.stack([r.cam_K for r in rois])),
             center=torch.tensor([r.center for r in rois], dtype=torch.float64),
             side=torch.tensor([r.side for r in rois], dtype=torch.float64),
             focal=torch.tensor([r.focal for r in rois], dtype=torch.float64),
-            diameter=self._diameters[obj_index.cpu()],
+            diameter=self._diameters[obj_index],
         )
         R, t = decode_poses(
             out.rot6d.float().cpu(), out.gamma.float().cpu(), geometry, self.input_size, self._z_mode, self._allocentric
         )
         if self.box_fit is not None:
-            R, t = self._fit_to_boxes(R, t, rois, obj_index.cpu())
+            R, t = self._fit_to_boxes(R, t, geometry.cam_K, rois, obj_index)
         q = matrix_to_quaternion(R)
         scores = torch.sigmoid(out.conf_logits.float()).cpu()
         best = scores.argmax(dim=1)
@@ -267,13 +268,15 @@ class PoseEstimator:
         return results
 
     def _fit_to_boxes(
-        self, R: torch.Tensor, t: torch.Tensor, rois: Sequence[RoIInput], obj_index: torch.Tensor
+        self, R: torch.Tensor, t: torch.Tensor, cam_K: torch.Tensor, rois: Sequence[RoIInput],
+        obj_index: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The box fit of R (B, 3, 3), t (B, 3) mm; an allocentric rotation turns with the new t."""
+        """The box fit of R (B, 3, 3), t (B, 3) mm with the RoIs' cam_K (B, 3, 3) and class indices (B,) on
+        the CPU; an allocentric rotation turns with the new t."""
         assert self.box_fit is not None
         t_fit = fit_translation_to_box(
             R, t,
-            cam_K=torch.from_numpy(np.stack([r.cam_K for r in rois])),
+            cam_K=cam_K,
             bbox=torch.tensor([r.bbox for r in rois], dtype=torch.float64),
             image_size=torch.tensor([r.image_size for r in rois], dtype=torch.float64),
             points=self._hull[obj_index],
