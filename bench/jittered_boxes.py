@@ -19,30 +19,25 @@ from pathlib import Path
 import numpy as np
 
 from pvit6d.data.bop import load_targets
+from pvit6d.evaluate import gt_detections, target_images
 from pvit6d.scoring import load_ground_truth
 
 
 def jittered_detections(dataset_dir: Path, noise: float, seed: int, split: str = "test") -> list[dict]:
-    """BOP22 detection entries, one per visible instance of a target object, score 1."""
+    """BOP22 detection entries, one per default box of `pvit6d evaluate` (evaluate.gt_detections), score 1."""
     if noise < 0:
         raise ValueError(f"noise must be >= 0, got {noise}")
     rng = np.random.default_rng(seed)
     targets = load_targets(dataset_dir)
     scenes = load_ground_truth(dataset_dir, targets, split)
-    images: dict[tuple[int, int], set[int]] = {}
-    for t in targets:
-        images.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
     out = []
-    for (scene_id, im_id), obj_ids in sorted(images.items()):
-        scene = scenes[scene_id]
-        for gt, info in zip(scene.gt[im_id], scene.gt_info[im_id], strict=True):
-            x, y, w, h = (float(v) for v in info.bbox_visib)
-            if gt.obj_id not in obj_ids or w <= 0 or h <= 0:
-                continue
+    for (scene_id, im_id), obj_ids in sorted(target_images(targets).items()):
+        for det in gt_detections(scenes[scene_id], im_id, obj_ids):
+            x, y, w, h = det.bbox
             cx = x + w / 2 + rng.normal(0.0, noise * w)
             cy = y + h / 2 + rng.normal(0.0, noise * h)
             w2, h2 = w * float(np.exp(rng.normal(0.0, noise))), h * float(np.exp(rng.normal(0.0, noise)))
-            out.append({"scene_id": scene_id, "image_id": im_id, "category_id": gt.obj_id,
+            out.append({"scene_id": scene_id, "image_id": im_id, "category_id": det.obj_id,
                         "bbox": [cx - w2 / 2, cy - h2 / 2, w2, h2], "score": 1.0, "time": -1.0})
     return out
 

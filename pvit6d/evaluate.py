@@ -48,7 +48,16 @@ def symmetric_iou(obj: ObjectInfo, R_est: np.ndarray, t_est: np.ndarray, R_gt: n
     return pose_box_iou(R_est, t_est, R_gt, t_gt, obj.box_min, obj.extent)
 
 
-def _gt_detections(scene: Any, im_id: int, obj_ids: set[int]) -> list[Detection]:
+def target_images(targets: Sequence[Any]) -> dict[tuple[int, int], set[int]]:
+    """{(scene_id, im_id): the obj_ids targeted in that image} of a split's targets."""
+    images: dict[tuple[int, int], set[int]] = {}
+    for t in targets:
+        images.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
+    return images
+
+
+def gt_detections(scene: Any, im_id: int, obj_ids: set[int]) -> list[Detection]:
+    """The default boxes: bbox_visib of every GT instance of `obj_ids` in the image, if not empty."""
     dets = []
     for gt, info in zip(scene.gt[im_id], scene.gt_info[im_id], strict=True):
         if gt.obj_id in obj_ids and info.bbox_visib[2] > 0 and info.bbox_visib[3] > 0:
@@ -61,9 +70,7 @@ def predict_split(
     detections: dict[tuple[int, int], list[Any]] | None = None, progress: bool = False,
 ) -> list[dict[str, Any]]:
     """One BOP19 result row per pose (scene_id, im_id, obj_id, score, R, t, time)."""
-    images: dict[tuple[int, int], set[int]] = {}
-    for t in targets:
-        images.setdefault((t.scene_id, t.im_id), set()).add(t.obj_id)
+    images = target_images(targets)
     keys = sorted(images)
     if progress:
         from tqdm import tqdm
@@ -74,7 +81,7 @@ def predict_split(
         scene = scenes[scene_id]
         obj_ids = images[(scene_id, im_id)]
         if detections is None:
-            dets = _gt_detections(scene, im_id, obj_ids)
+            dets = gt_detections(scene, im_id, obj_ids)
         else:
             dets = [Detection(d.obj_id, tuple(float(v) for v in d.bbox), d.score)
                     for d in detections.get((scene_id, im_id), []) if d.obj_id in obj_ids]
