@@ -2,6 +2,7 @@ import numpy as np
 import pytest
 import torch
 
+from pvit6d.geometry.camera import project
 from pvit6d.geometry.roi import crop_affine, crop_image, roi_from_bbox
 from pvit6d.inference import Detection, InvalidInputError, PoseEstimator
 from pvit6d.models.checkpoint import save_checkpoint
@@ -103,8 +104,7 @@ def test_missing_default_model_says_so(monkeypatch, tmp_path):
 
 def _projected_size(estimator: PoseEstimator, pose) -> np.ndarray:
     """(2,) width, height px of the projected hull points of the pose's object."""
-    X = estimator.objects[pose.detected_obj_id].hull_points @ pose.R.T + pose.t
-    uv = (X @ np.array(K).T)[:, :2] / X[:, 2:]
+    uv = project(estimator.objects[pose.detected_obj_id].hull_points @ pose.R.T + pose.t, np.array(K))
     return uv.max(0) - uv.min(0)
 
 

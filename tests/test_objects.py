@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 
+from pvit6d.geometry.camera import project
 from pvit6d.objects import (
     HULL_DIRECTIONS,
     ModelsInfoError,
@@ -199,8 +200,7 @@ def test_malformed_models_info(tmp_path):
 
 
 def _projected_box(points: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    X = points @ R.T + t
-    uv = X[:, :2] / X[:, 2:] * 572.0
+    uv = project(points @ R.T + t, np.diag([572.0, 572.0, 1.0]))
     return np.concatenate([uv.min(0), uv.max(0)])
 
 

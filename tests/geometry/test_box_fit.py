@@ -9,6 +9,7 @@ from scipy.spatial.transform import Rotation
 
 from pvit6d.geometry.box3d import box_corners
 from pvit6d.geometry.box_fit import BoxFit, fit_translation_to_box
+from pvit6d.geometry.camera import project
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])  # LM-O's camera
 SIZE = (640, 480)
@@ -17,20 +18,19 @@ POINTS = box_corners(np.array([-40.0, -30.0, -20.0]), np.array([80.0, 60.0, 40.0
 
 def projected_box(R: np.ndarray, t: np.ndarray, points: np.ndarray = POINTS) -> np.ndarray:
     """(4,) x, y, w, h px of the object's projection."""
-    X = points @ R.T + t
-    uv = (X @ K.T)[:, :2] / X[:, 2:]
+    uv = project(points @ R.T + t, K)
     lo, hi = uv.min(0), uv.max(0)
     return np.concatenate([lo, hi - lo])
 
 
-def fit(R, t, bbox, fit=BoxFit(), points=POINTS, valid=None) -> np.ndarray:
+def fit(R, t, bbox, params=BoxFit(), points=POINTS, valid=None) -> np.ndarray:
     """One RoI through the batched function."""
     B = 1
     valid = np.ones(len(points), bool) if valid is None else valid
     out = fit_translation_to_box(
         torch.tensor(R)[None], torch.tensor(t)[None], torch.tensor(K).expand(B, 3, 3),
         torch.tensor(bbox, dtype=torch.float64)[None], torch.tensor(SIZE, dtype=torch.float64)[None],
-        torch.tensor(points)[None], torch.tensor(valid)[None], fit,
+        torch.tensor(points)[None], torch.tensor(valid)[None], params,
     )
     return out[0].numpy()
 
