@@ -34,6 +34,7 @@ from pvit6d.data.results import write_results_csv
 from pvit6d.error_breakdown import format_breakdown, pose_errors, summarize
 from pvit6d.geometry.box3d import pose_box_iou
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT, BoxFit
+from pvit6d.geometry.crop_views import SINGLE_VIEW, VIEW_COUNTS, CropViews
 from pvit6d.inference import Detection, PoseEstimator
 from pvit6d.objects import ObjectInfo, ObjectRegistry
 from pvit6d.scoring import Report, TargetResult, load_ground_truth, score_estimates
@@ -124,11 +125,12 @@ def error_breakdown(report: Report, rows: Sequence[dict[str, Any]], scenes: dict
 def evaluate(
     dataset_dir: str | Path, checkpoint: str | Path | None = None, detections_file: str | Path | None = None,
     out_dir: str | Path | None = None, device: str = "auto", precision: str = "auto", split: str = "test",
-    progress: bool = False, box_fit: BoxFit | None = DEFAULT_BOX_FIT,
+    progress: bool = False, box_fit: BoxFit | None = DEFAULT_BOX_FIT, views: CropViews = SINGLE_VIEW,
 ) -> dict[str, Any]:
     """Predict, write results and plots (if out_dir), return the metrics dict (eval-results keys + rho)."""
     dataset_dir = Path(dataset_dir)
-    estimator = PoseEstimator.from_checkpoint(checkpoint, device=device, precision=precision, box_fit=box_fit)
+    estimator = PoseEstimator.from_checkpoint(checkpoint, device=device, precision=precision, box_fit=box_fit,
+                                              views=views)
     targets = load_targets(dataset_dir)
     scenes = load_ground_truth(dataset_dir, targets, split)
     registry = ObjectRegistry.from_models_dir(dataset_dir / "models")
@@ -171,11 +173,14 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--split", default="test")
     p.add_argument("--no-box-fit", action="store_true",
                    help="keep the network's translation (no fit of the projected object to its box)")
+    p.add_argument("--views", type=int, default=1, choices=VIEW_COUNTS,
+                   help="test-time views: crops per detection whose poses are combined (default 1)")
 
 
 def run_evaluate(args: argparse.Namespace) -> int:
     result = evaluate(args.dataset_dir, args.checkpoint, args.detections, args.out, args.device, args.precision,
-                      args.split, progress=not args.json, box_fit=None if args.no_box_fit else DEFAULT_BOX_FIT)
+                      args.split, progress=not args.json, box_fit=None if args.no_box_fit else DEFAULT_BOX_FIT,
+                      views=CropViews(args.views))
     report: Report = result.pop("_report")
     if args.json:
         print(json.dumps(result))

@@ -3,7 +3,9 @@
 Two steps, so a server can batch RoIs of many requests into one forward pass:
   prepare(image, cam_K, detections) -> RoIInputs (one per usable detection) + Rejections
   predict(rois)                      -> PoseEstimates, one per RoI, same order
-`estimate` does both for one image. `predict` ends with the box fit (geometry/box_fit.py) unless the
+`estimate` does both for one image. With test-time views (geometry/crop_views.py; one view by
+default) each RoI holds several crops of its detection, and `predict` combines their poses into one.
+`predict` ends with the box fit (geometry/box_fit.py) unless the
 estimator is made with box_fit=None: the translation is moved toward the one that makes the projected
 object fit its detection box, which helps with tight boxes (the default evaluation's visible boxes) and
 less, or not at all, with loose ones. On CUDA the image is uploaded once and all its RoIs are cropped
@@ -24,6 +26,7 @@ from pvit6d.device import resolve_device, resolve_dtype
 from pvit6d.geometry.allocentric import allocentric_to_egocentric, egocentric_to_allocentric
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT, BoxFit, fit_translation_to_box
 from pvit6d.geometry.camera import InvalidIntrinsicsError, check_intrinsics
+from pvit6d.geometry.crop_views import SINGLE_VIEW, CropViews, combine_view_poses, view_boxes
 from pvit6d.geometry.roi import (
     InvalidBoxError,
     bbox_overlaps_image,
@@ -70,16 +73,17 @@ class Rejection:
 
 @dataclass(frozen=True)
 class RoIInput:
-    """One prepared crop, ready to be batched with others (of any image) into `predict`."""
+    """One prepared detection, ready to be batched with others (of any image) into `predict`: its crops,
+    one per test-time view (V = the estimator's `views.count`, 1 by default; view 0 is the box itself)."""
 
     detection: int
     obj_id: int
     obj_index: int  # class index of obj_id in the model
-    crop: torch.Tensor  # (3, S, S) normalised, float32, on the estimator's device
+    crops: torch.Tensor  # (V, 3, S, S) normalised, float32, on the estimator's device
     cam_K: np.ndarray  # (3, 3) float64, intrinsics of the full image
-    center: tuple[float, float]  # RoI centre, px
-    side: float  # RoI side, px
-    focal: float  # SIZP focal length, px
+    centers: tuple[tuple[float, float], ...]  # V RoI centres, px
+    sides: tuple[float, ...]  # V RoI sides, px
+    focals: tuple[float, ...]  # V SIZP focal lengths, px
     bbox: tuple[float, float, float, float]  # the detection box x, y, w, h, px
     image_size: tuple[int, int]  # width, height of the full image, px
 
@@ -103,7 +107,7 @@ class PoseEstimator:
 
     def __init__(
         self, checkpoint: Checkpoint, device: str = "auto", precision: str = "auto",
-        box_fit: BoxFit | None = DEFAULT_BOX_FIT,
+        box_fit: BoxFit | None = DEFAULT_BOX_FIT, views: CropViews = SINGLE_VIEW,
     ) -> None:
         self.checkpoint = checkpoint
         self.device = resolve_device(device)
@@ -119,20 +123,22 @@ class PoseEstimator:
         self._diameters = torch.tensor([o.diameter for o in self.objects], dtype=torch.float64)
         self.box_fit = box_fit
         self._hull, self._hull_valid = _padded_hull_points(self.objects)
+        self.views = views
+        self._sym_R, self._sym_t = _padded_symmetries(self.objects)
         self._z_mode = cfg.z_mode
         self._allocentric = cfg.allocentric
 
     @classmethod
     def from_checkpoint(
         cls, path: str | Path | None = None, device: str = "auto", precision: str = "auto",
-        box_fit: BoxFit | None = DEFAULT_BOX_FIT,
+        box_fit: BoxFit | None = DEFAULT_BOX_FIT, views: CropViews = SINGLE_VIEW,
     ) -> PoseEstimator:
         """Load a checkpoint folder; None means the bundled default model. box_fit None: no box fit."""
         if path is None:
             path = DEFAULT_CHECKPOINT
             if not (path / "model.json").is_file():
                 raise FileNotFoundError(f"no model yet: the bundled default model is missing at {path}")
-        return cls(load_checkpoint(path), device=device, precision=precision, box_fit=box_fit)
+        return cls(load_checkpoint(path), device=device, precision=precision, box_fit=box_fit, views=views)
 
     @property
     def model_info(self) -> dict[str, Any]:
@@ -153,6 +159,7 @@ class PoseEstimator:
                 "weight": self.box_fit.weight, "aspect_tolerance": self.box_fit.aspect_tolerance,
                 "objects_without_hull": [o.obj_id for o in self.objects if o.hull_points is None],
             },
+            "views": {"count": self.views.count, "shift": self.views.shift, "scale": self.views.scale},
         }
 
     # -- prepare -----------------------------------------------------------------------------
@@ -195,12 +202,14 @@ class PoseEstimator:
         if not accepted:
             return [], rejected
 
-        S = self.input_size
-        geo = []
+        S, V = self.input_size, self.views.count
+        geo = []  # (centre, side, focal, affine) per view of each accepted detection, detection-major
         size = (int(W), int(H))
         for _, _, bbox in accepted:
-            center, side = roi_from_bbox(bbox, self.roi_scale)
-            geo.append((center, float(side), float(sizp_focal(K, bbox[2:])), crop_affine(center, side, S)))
+            for box in view_boxes(bbox, self.views) if V > 1 else [bbox]:
+                center, side = roi_from_bbox(box, self.roi_scale)
+                geo.append(((float(center[0]), float(center[1])), float(side), float(sizp_focal(K, box[2:])),
+                            crop_affine(center, side, S)))
         if self.device.type == "cuda":
             img = torch.from_numpy(image).to(self.device, non_blocking=True).permute(2, 0, 1).float()
             A = torch.from_numpy(np.stack([g[3] for g in geo]))
@@ -208,47 +217,57 @@ class PoseEstimator:
         else:
             crops = torch.from_numpy(np.stack([crop_image(image, g[3], S) for g in geo])).permute(0, 3, 1, 2).float()
         crops = (crops - self._mean) / self._std
-        rois = [
-            RoIInput(
+        rois = []
+        for k, (i, det, bbox) in enumerate(accepted):
+            views = geo[k * V:(k + 1) * V]
+            rois.append(RoIInput(
                 detection=i,
                 obj_id=det.obj_id,
                 obj_index=self.objects.index(det.obj_id),
-                crop=crops[k],
+                crops=crops[k * V:(k + 1) * V],
                 cam_K=K,
-                center=(float(center[0]), float(center[1])),
-                side=side,
-                focal=focal,
+                centers=tuple(g[0] for g in views),
+                sides=tuple(g[1] for g in views),
+                focals=tuple(g[2] for g in views),
                 bbox=(float(bbox[0]), float(bbox[1]), float(bbox[2]), float(bbox[3])),
                 image_size=size,
-            )
-            for k, ((i, det, bbox), (center, side, focal, _)) in enumerate(zip(accepted, geo, strict=True))
-        ]
+            ))
         return rois, rejected
 
     # -- predict -----------------------------------------------------------------------------
     @torch.inference_mode()
     def predict(self, rois: Sequence[RoIInput]) -> list[PoseEstimate]:
-        """One forward pass over RoIs of any number of images; results in input order."""
+        """One forward pass over RoIs of any number of images (B RoIs, B x V crops); results in input order.
+        With V > 1 views the poses of each RoI's crops are combined and its scores are their mean."""
         if not rois:
             return []
-        images = torch.stack([r.crop for r in rois]).to(self.device, self.dtype)
-        obj_index = torch.tensor([r.obj_index for r in rois], dtype=torch.int64, device=self.device)
-        out = self.model(images, obj_index)
-        obj_index = obj_index.cpu()
+        B, V = len(rois), self.views.count
+        if any(r.crops.shape[0] != V for r in rois):
+            raise ValueError(f"every RoI must hold {V} view crops (this estimator's views.count), got "
+                             f"{sorted({int(r.crops.shape[0]) for r in rois})}: prepare it with this estimator")
+        images = torch.cat([r.crops for r in rois]).to(self.device, self.dtype)
+        obj_index = torch.tensor([r.obj_index for r in rois], dtype=torch.int64)
+        out = self.model(images, obj_index.repeat_interleave(V).to(self.device))
+        cam_K = torch.from_numpy(np.stack([r.cam_K for r in rois]))
         geometry = CropGeometry(
-            cam_K=torch.from_numpy(np.stack([r.cam_K for r in rois])),
-            center=torch.tensor([r.center for r in rois], dtype=torch.float64),
-            side=torch.tensor([r.side for r in rois], dtype=torch.float64),
-            focal=torch.tensor([r.focal for r in rois], dtype=torch.float64),
-            diameter=self._diameters[obj_index],
+            cam_K=cam_K.repeat_interleave(V, dim=0),
+            center=torch.tensor([c for r in rois for c in r.centers], dtype=torch.float64),
+            side=torch.tensor([s for r in rois for s in r.sides], dtype=torch.float64),
+            focal=torch.tensor([f for r in rois for f in r.focals], dtype=torch.float64),
+            diameter=self._diameters[obj_index].repeat_interleave(V),
         )
         R, t = decode_poses(
             out.rot6d.float().cpu(), out.gamma.float().cpu(), geometry, self.input_size, self._z_mode, self._allocentric
         )
-        if self.box_fit is not None:
-            R, t = self._fit_to_boxes(R, t, geometry.cam_K, rois, obj_index)
-        q = matrix_to_quaternion(R)
         scores = torch.sigmoid(out.conf_logits.float()).cpu()
+        if V > 1:
+            R, t = combine_view_poses(
+                R.view(B, V, 3, 3), t.view(B, V, 3), self._sym_R[obj_index], self._sym_t[obj_index]
+            )
+            scores = scores.view(B, V, -1).mean(dim=1)
+        if self.box_fit is not None:
+            R, t = self._fit_to_boxes(R, t, cam_K, rois, obj_index)
+        q = matrix_to_quaternion(R)
         best = scores.argmax(dim=1)
         results = []
         for k, roi in enumerate(rois):
@@ -315,3 +334,15 @@ def _padded_hull_points(objects: ObjectRegistry) -> tuple[torch.Tensor, torch.Te
         points[c, : len(h)] = torch.tensor(np.asarray(h, np.float64))
         valid[c, : len(h)] = True
     return points, valid
+
+
+def _padded_symmetries(objects: ObjectRegistry) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per class, its symmetries padded with identities to one count: (C, S, 3, 3) rotations and (C, S, 3)
+    mm translations, identity first (test-time views align their poses with them)."""
+    n = max(len(o.sym_R) for o in objects)
+    sym_R = torch.eye(3, dtype=torch.float64).repeat(len(objects), n, 1, 1)
+    sym_t = torch.zeros((len(objects), n, 3), dtype=torch.float64)
+    for c, o in enumerate(objects):
+        sym_R[c, : len(o.sym_R)] = torch.tensor(np.asarray(o.sym_R, np.float64))
+        sym_t[c, : len(o.sym_t)] = torch.tensor(np.asarray(o.sym_t, np.float64))
+    return sym_R, sym_t

@@ -30,6 +30,7 @@ SERVE_FLAGS = {  # flag -> (settings field, type, help)
     "--max-queue-rois": ("max_queue_rois", int, "queue bound in RoIs (default 256)"),
     "--min-confidence": ("min_confidence", float, "default confidence threshold (default 0)"),
     "--box-fit": ("box_fit", str, "true | false: fit each translation to its detection box (default true)"),
+    "--views": ("views", int, "1 | 3 | 5 | 7: test-time views per detection (default 1)"),
     "--log-level": ("log_level", str, "debug | info | warning | error"),
 }
 

@@ -51,11 +51,13 @@ def estimator_loader(settings: ServiceSettings) -> Callable[[], Estimator]:
 
     def load() -> Estimator:
         from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT
+        from pvit6d.geometry.crop_views import CropViews
         from pvit6d.inference import PoseEstimator
 
         return PoseEstimator.from_checkpoint(settings.checkpoint, device=settings.device,
                                              precision=settings.precision,
-                                             box_fit=DEFAULT_BOX_FIT if settings.box_fit else None)
+                                             box_fit=DEFAULT_BOX_FIT if settings.box_fit else None,
+                                             views=CropViews(settings.views))
 
     return load
 

@@ -58,6 +58,9 @@ class ServiceSettings(BaseSettings):
     # -- results ------------------------------------------------------------------------------
     box_fit: bool = Field(True, description="move each translation toward the one that makes the projected "
                           "object fit its detection box (pvit6d/geometry/box_fit.py); turn off for loose boxes")
+    views: int = Field(1, description="test-time views: crops per detection whose poses are "
+                                       "combined (pvit6d/geometry/crop_views.py); each costs one more "
+                                       "crop in the forward pass, max_batch_rois counts detections")
     min_confidence: float = Field(0.0, ge=0.0, le=1.0, description="default confidence threshold; a request "
                                   "may set its own")
 
@@ -116,6 +119,15 @@ class ServiceSettings(BaseSettings):
     def _check_sizes(cls, v: tuple[int, ...]) -> tuple[int, ...]:
         if any(n < 1 for n in v):
             raise ValueError(f"batch sizes must be >= 1, got {list(v)}")
+        return v
+
+    @field_validator("views")
+    @classmethod
+    def _check_views(cls, v: int) -> int:
+        from pvit6d.geometry.crop_views import VIEW_COUNTS
+
+        if v not in VIEW_COUNTS:
+            raise ValueError(f"must be one of {', '.join(map(str, VIEW_COUNTS))} (crops per detection), got {v}")
         return v
 
     @field_validator("device")

@@ -80,3 +80,19 @@ def test_no_box_fit_evaluates_the_network_alone(evaluated, lmo_dir):
     assert plain["n_targets"] == result["n_targets"]
     assert (plain["mean_auc_add_s"], plain["error_breakdown"]["all"]["median_depth_d"]) != (
         result["mean_auc_add_s"], result["error_breakdown"]["all"]["median_depth_d"])
+
+
+def test_views_reach_the_estimator_and_change_the_poses(evaluated, lmo_dir):
+    """--views 3 crops every target three times (model.views reported) and its combined poses differ from
+    the one-view run's; --views 2 is refused."""
+    result, _ = evaluated
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        assert evaluate_main([str(lmo_dir), "--json", "--device", "cpu", "--views", "3"]) == 0
+    three = json.loads(buf.getvalue())
+    assert result["model"]["views"]["count"] == 1 and three["model"]["views"]["count"] == 3
+    assert three["n_targets"] == result["n_targets"]
+    median_rotation = [r["error_breakdown"]["all"]["median_rotation_deg"] for r in (three, result)]
+    assert median_rotation[0] != median_rotation[1]
+    with pytest.raises(SystemExit), contextlib.redirect_stderr(io.StringIO()):
+        evaluate_main([str(lmo_dir), "--views", "2"])

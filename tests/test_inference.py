@@ -66,9 +66,10 @@ def test_crop_matches_the_geometry_convention(estimator, image):
     ref = crop_image(image, crop_affine(center, side, S), S).astype(np.float32)
     mean = np.array(estimator.checkpoint.preprocessing.mean) * 255
     std = np.array(estimator.checkpoint.preprocessing.std) * 255
-    got = rois[0].crop.permute(1, 2, 0).numpy() * std + mean
+    assert rois[0].crops.shape == (1, 3, S, S)
+    got = rois[0].crops[0].permute(1, 2, 0).numpy() * std + mean
     assert np.abs(got - ref).max() < 1e-3
-    assert rois[0].side == pytest.approx(1.2 * 60) and rois[0].focal == 600.0
+    assert rois[0].sides == (pytest.approx(1.2 * 60),) and rois[0].focals == (600.0,)
 
 
 @pytest.mark.parametrize(
@@ -148,3 +149,49 @@ def test_objects_saved_without_hull_points_are_left_as_the_network_put_them(tmp_
     assert fit.model_info["box_fit"]["objects_without_hull"] == [1, 2]
     dets = [Detection(1, (100.0, 120.0, 60.0, 40.0))]
     assert np.allclose(fit.estimate(image, K, dets)[0][0].t, plain.estimate(image, K, dets)[0][0].t)
+
+
+def test_crop_views_crop_each_view_box_and_combine_them(estimator, image):
+    """With 7 views each RoI holds the crops of view_boxes (view 0: the box itself, as with one view); the
+    pose is combine_view_poses of the views' own poses and the scores are their mean."""
+    from pvit6d.geometry.crop_views import CropViews, combine_view_poses, view_boxes
+
+    views = CropViews(7)
+    multi = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", box_fit=None, views=views)
+    single = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", box_fit=None)
+    bbox = (300.0, 200.0, 50.0, 70.0)
+    rois, _ = multi.prepare(image, K, [Detection(2, bbox)])
+    (one,), _ = single.prepare(image, K, [Detection(2, bbox)])
+    roi = rois[0]
+    assert roi.crops.shape == (7, 3, multi.input_size, multi.input_size) and len(roi.sides) == 7
+    assert torch.equal(roi.crops[0], one.crops[0]) and roi.centers[0] == one.centers[0]
+    per_view = [single.estimate(image, K, [Detection(2, tuple(b))])[0][0] for b in view_boxes(np.array(bbox), views)]
+    assert len({round(float(p.t[2]), 3) for p in per_view}) > 1  # the views do differ
+    (combined,) = multi.predict(rois)
+    sym = multi.objects[2]
+    R_ref, t_ref = combine_view_poses(
+        torch.from_numpy(np.stack([p.R for p in per_view]))[None].double(),
+        torch.from_numpy(np.stack([p.t for p in per_view]))[None].double(),
+        torch.tensor(np.asarray(sym.sym_R))[None], torch.tensor(np.asarray(sym.sym_t))[None])
+    assert np.allclose(combined.R, R_ref[0].numpy(), atol=1e-5)
+    assert np.allclose(combined.t, t_ref[0].numpy(), rtol=1e-5)
+    assert combined.detected_confidence == pytest.approx(np.mean([p.detected_confidence for p in per_view]), abs=1e-5)
+    assert multi.model_info["views"] == {"count": 7, "shift": 0.1, "scale": 0.1}
+
+
+def test_views_batch_like_single_crops(estimator, image):
+    """RoIs with several views batch with each other as one-view RoIs do; RoIs made by an estimator with
+    another view count are refused with a message."""
+    from pvit6d.geometry.crop_views import CropViews
+
+    multi = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", views=CropViews(3))
+    a, _ = multi.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))])
+    b, _ = multi.prepare(image[::-1].copy(), K, [Detection(2, (300.0, 200.0, 50.0, 70.0))])
+    together = multi.predict(a + b)
+    alone = multi.predict(a) + multi.predict(b)
+    for x, y in zip(together, alone, strict=True):
+        assert np.allclose(x.R, y.R, atol=1e-5) and np.allclose(x.t, y.t, rtol=1e-5)
+        assert np.allclose(x.R @ x.R.T, np.eye(3), atol=1e-6)
+    single, _ = estimator.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))])
+    with pytest.raises(ValueError, match="3 view crops"):
+        multi.predict(single)

@@ -100,3 +100,16 @@ def test_box_fit_is_on_unless_turned_off(monkeypatch):
     monkeypatch.setenv("PVIT6D_BOX_FIT", "false")
     settings = load_settings()
     assert settings.box_fit is False and estimator_loader(settings)().box_fit is None
+
+
+def test_views_reach_the_estimator_and_bad_counts_are_refused(monkeypatch):
+    """PVIT6D_VIEWS (default 1) reaches the estimator the service loads; a count it cannot crop is an error
+    that names the variable."""
+    from service.app import estimator_loader
+
+    assert load_settings().views == 1
+    monkeypatch.setenv("PVIT6D_VIEWS", "5")
+    assert estimator_loader(load_settings())().views.count == 5
+    monkeypatch.setenv("PVIT6D_VIEWS", "4")
+    with pytest.raises(SettingsError, match="PVIT6D_VIEWS: must be one of 1, 3, 5, 7"):
+        load_settings()
