@@ -86,6 +86,7 @@ class RoIInput:
     focals: tuple[float, ...]  # V SIZP focal lengths, px
     bbox: tuple[float, float, float, float]  # the detection box x, y, w, h, px
     image_size: tuple[int, int]  # width, height of the full image, px
+    box_fit: bool = False  # end with the box fit (the estimator's parameters)
 
 
 @dataclass(frozen=True)
@@ -121,7 +122,8 @@ class PoseEstimator:
         self._mean = torch.tensor(pre.mean, device=self.device).view(3, 1, 1) * 255.0
         self._std = torch.tensor(pre.std, device=self.device).view(3, 1, 1) * 255.0
         self._diameters = torch.tensor([o.diameter for o in self.objects], dtype=torch.float64)
-        self.box_fit = box_fit
+        self.box_fit = box_fit  # the default; a request may turn it on (these parameters, else the defaults)
+        self._box_fit_params = box_fit or DEFAULT_BOX_FIT
         self._hull, self._hull_valid = _padded_hull_points(self.objects)
         self.views = views
         self._sym_R, self._sym_t = _padded_symmetries(self.objects)
@@ -164,14 +166,24 @@ class PoseEstimator:
 
     # -- prepare -----------------------------------------------------------------------------
     def prepare(
-        self, image: np.ndarray, cam_K: Any, detections: Sequence[Detection]
+        self, image: np.ndarray, cam_K: Any, detections: Sequence[Detection],
+        views: int | None = None, box_fit: bool | None = None,
     ) -> tuple[list[RoIInput], list[Rejection]]:
-        """Validate and crop. image: (H, W, 3) uint8 RGB; cam_K (3, 3) px.
+        """Validate and crop. image: (H, W, 3) uint8 RGB; cam_K (3, 3) px. views (crops per detection, one
+        of VIEW_COUNTS) and box_fit (on or off) override the estimator's defaults for these RoIs.
 
-        Raises InvalidInputError (codes: invalid_image, invalid_intrinsics, invalid_box) for problems
-        that make the whole request unusable; unknown objects and boxes outside the image come back
-        as Rejections so the other detections still get poses.
+        Raises InvalidInputError (codes: invalid_image, invalid_intrinsics, invalid_box, invalid_views)
+        for problems that make the whole request unusable; unknown objects and boxes outside the image
+        come back as Rejections so the other detections still get poses.
         """
+        if views is None:
+            crop_views = self.views
+        else:
+            try:
+                crop_views = CropViews(views, shift=self.views.shift, scale=self.views.scale)
+            except ValueError as exc:
+                raise InvalidInputError("invalid_views", str(exc)) from exc
+        fit = self.box_fit is not None if box_fit is None else bool(box_fit)
         if not isinstance(image, np.ndarray) or image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
             raise InvalidInputError(
                 "invalid_image",
@@ -202,11 +214,11 @@ class PoseEstimator:
         if not accepted:
             return [], rejected
 
-        S, V = self.input_size, self.views.count
+        S, V = self.input_size, crop_views.count
         geo = []  # (centre, side, focal, affine) per view of each accepted detection, detection-major
         size = (int(W), int(H))
         for _, _, bbox in accepted:
-            for box in view_boxes(bbox, self.views) if V > 1 else [bbox]:
+            for box in view_boxes(bbox, crop_views) if V > 1 else [bbox]:
                 center, side = roi_from_bbox(box, self.roi_scale)
                 geo.append(((float(center[0]), float(center[1])), float(side), float(sizp_focal(K, box[2:])),
                             crop_affine(center, side, S)))
@@ -231,42 +243,37 @@ class PoseEstimator:
                 focals=tuple(g[2] for g in views),
                 bbox=(float(bbox[0]), float(bbox[1]), float(bbox[2]), float(bbox[3])),
                 image_size=size,
+                box_fit=fit,
             ))
         return rois, rejected
 
     # -- predict -----------------------------------------------------------------------------
     @torch.inference_mode()
     def predict(self, rois: Sequence[RoIInput]) -> list[PoseEstimate]:
-        """One forward pass over RoIs of any number of images (B RoIs, B x V crops); results in input order.
-        With V > 1 views the poses of each RoI's crops are combined and its scores are their mean."""
+        """One forward pass over RoIs of any number of images (all their view crops); results in input order.
+        The poses of a RoI's views are combined and its scores are their mean; then RoIs prepared with
+        the box fit are fitted to their boxes."""
         if not rois:
             return []
-        B, V = len(rois), self.views.count
-        if any(r.crops.shape[0] != V for r in rois):
-            raise ValueError(f"every RoI must hold {V} view crops (this estimator's views.count), got "
-                             f"{sorted({int(r.crops.shape[0]) for r in rois})}: prepare it with this estimator")
+        counts = torch.tensor([r.crops.shape[0] for r in rois])
         images = torch.cat([r.crops for r in rois]).to(self.device, self.dtype)
         obj_index = torch.tensor([r.obj_index for r in rois], dtype=torch.int64)
-        out = self.model(images, obj_index.repeat_interleave(V).to(self.device))
+        out = self.model(images, obj_index.repeat_interleave(counts).to(self.device))
         cam_K = torch.from_numpy(np.stack([r.cam_K for r in rois]))
         geometry = CropGeometry(
-            cam_K=cam_K.repeat_interleave(V, dim=0),
+            cam_K=cam_K.repeat_interleave(counts, dim=0),
             center=torch.tensor([c for r in rois for c in r.centers], dtype=torch.float64),
             side=torch.tensor([s for r in rois for s in r.sides], dtype=torch.float64),
             focal=torch.tensor([f for r in rois for f in r.focals], dtype=torch.float64),
-            diameter=self._diameters[obj_index].repeat_interleave(V),
+            diameter=self._diameters[obj_index].repeat_interleave(counts),
         )
         R, t = decode_poses(
             out.rot6d.float().cpu(), out.gamma.float().cpu(), geometry, self.input_size, self._z_mode, self._allocentric
         )
-        scores = torch.sigmoid(out.conf_logits.float()).cpu()
-        if V > 1:
-            R, t = combine_view_poses(
-                R.view(B, V, 3, 3), t.view(B, V, 3), self._sym_R[obj_index], self._sym_t[obj_index]
-            )
-            scores = scores.view(B, V, -1).mean(dim=1)
-        if self.box_fit is not None:
-            R, t = self._fit_to_boxes(R, t, cam_K, rois, obj_index)
+        R, t, scores = self._combine_views(R, t, torch.sigmoid(out.conf_logits.float()).cpu(), counts, obj_index)
+        fit = torch.tensor([r.box_fit for r in rois]).nonzero()[:, 0]
+        if len(fit):
+            R[fit], t[fit] = self._fit_to_boxes(R[fit], t[fit], cam_K[fit], [rois[k] for k in fit], obj_index[fit])
         q = matrix_to_quaternion(R)
         best = scores.argmax(dim=1)
         results = []
@@ -286,13 +293,32 @@ class PoseEstimator:
             )
         return results
 
+    def _combine_views(
+        self, R: torch.Tensor, t: torch.Tensor, scores: torch.Tensor, counts: torch.Tensor, obj_index: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Per RoI, its views' R (N, 3, 3), t (N, 3) and scores (N, C), N = counts.sum(), combined into
+        (B, 3, 3), (B, 3), (B, C), B = len(counts); RoIs with the same view count go together."""
+        B = len(counts)
+        starts = torch.cumsum(counts, 0) - counts
+        R_out, t_out = R.new_empty((B, 3, 3)), t.new_empty((B, 3))
+        s_out = scores.new_empty((B, scores.shape[1]))
+        for V in counts.unique().tolist():
+            ks = (counts == V).nonzero()[:, 0]
+            rows = starts[ks, None] + torch.arange(V)  # (n, V) rows of R, t, scores
+            if V == 1:
+                R_out[ks], t_out[ks] = R[rows[:, 0]], t[rows[:, 0]]
+            else:
+                cls = obj_index[ks]
+                R_out[ks], t_out[ks] = combine_view_poses(R[rows], t[rows], self._sym_R[cls], self._sym_t[cls])
+            s_out[ks] = scores[rows].mean(dim=1)
+        return R_out, t_out, s_out
+
     def _fit_to_boxes(
         self, R: torch.Tensor, t: torch.Tensor, cam_K: torch.Tensor, rois: Sequence[RoIInput],
         obj_index: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor]:
         """The box fit of R (B, 3, 3), t (B, 3) mm with the RoIs' cam_K (B, 3, 3) and class indices (B,) on
         the CPU; an allocentric rotation turns with the new t."""
-        assert self.box_fit is not None
         t_fit = fit_translation_to_box(
             R, t,
             cam_K=cam_K,
@@ -300,17 +326,18 @@ class PoseEstimator:
             image_size=torch.tensor([r.image_size for r in rois], dtype=torch.float64),
             points=self._hull[obj_index],
             valid=self._hull_valid[obj_index],
-            fit=self.box_fit,
+            fit=self._box_fit_params,
         )
         if self._allocentric:  # the network saw the object's appearance, which moves with its ray
             R = allocentric_to_egocentric(egocentric_to_allocentric(R, t), t_fit)
         return R, t_fit
 
     def estimate(
-        self, image: np.ndarray, cam_K: Any, detections: Sequence[Detection]
+        self, image: np.ndarray, cam_K: Any, detections: Sequence[Detection],
+        views: int | None = None, box_fit: bool | None = None,
     ) -> tuple[list[PoseEstimate], list[Rejection]]:
         """prepare + predict for one image."""
-        rois, rejected = self.prepare(image, cam_K, detections)
+        rois, rejected = self.prepare(image, cam_K, detections, views=views, box_fit=box_fit)
         return self.predict(rois), rejected
 
     def warmup(self, batch_sizes: Sequence[int] = (1, 8)) -> None:

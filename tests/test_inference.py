@@ -179,19 +179,28 @@ def test_crop_views_crop_each_view_box_and_combine_them(estimator, image):
     assert multi.model_info["views"] == {"count": 7, "shift": 0.1, "scale": 0.1}
 
 
-def test_views_batch_like_single_crops(estimator, image):
-    """RoIs with several views batch with each other as one-view RoIs do; RoIs made by an estimator with
-    another view count are refused with a message."""
+def test_views_and_the_box_fit_may_differ_per_request_within_one_batch(estimator, image):
+    """prepare(views=, box_fit=) overrides the estimator's defaults for its RoIs; RoIs with different view
+    counts and fits batch together and give what each gives alone, and the same as an estimator made with
+    those defaults; a view count that cannot be cropped is an invalid request."""
     from pvit6d.geometry.crop_views import CropViews
 
-    multi = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", views=CropViews(3))
-    a, _ = multi.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))])
-    b, _ = multi.prepare(image[::-1].copy(), K, [Detection(2, (300.0, 200.0, 50.0, 70.0))])
-    together = multi.predict(a + b)
-    alone = multi.predict(a) + multi.predict(b)
+    a, _ = estimator.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))], views=3, box_fit=False)
+    b, _ = estimator.prepare(image[::-1].copy(), K, [Detection(2, (300.0, 200.0, 50.0, 70.0))])
+    c, _ = estimator.prepare(image, K, [Detection(2, (20.0, 30.0, 90.0, 50.0))], views=7)
+    assert [r.crops.shape[0] for r in a + b + c] == [3, 1, 7] and [r.box_fit for r in a + b + c] == [False, True, True]
+    together = estimator.predict(a + b + c)
+    alone = estimator.predict(a) + estimator.predict(b) + estimator.predict(c)
     for x, y in zip(together, alone, strict=True):
         assert np.allclose(x.R, y.R, atol=1e-5) and np.allclose(x.t, y.t, rtol=1e-5)
         assert np.allclose(x.R @ x.R.T, np.eye(3), atol=1e-6)
-    single, _ = estimator.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))])
-    with pytest.raises(ValueError, match="3 view crops"):
-        multi.predict(single)
+        assert x.confidence == pytest.approx(y.confidence, abs=1e-5)
+    three_plain = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", box_fit=None,
+                                views=CropViews(3))
+    (ref,), _ = three_plain.estimate(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))])
+    assert np.allclose(together[0].R, ref.R, atol=1e-5) and np.allclose(together[0].t, ref.t, rtol=1e-5)
+    (fitted,), _ = three_plain.estimate(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))], box_fit=True)
+    assert not np.allclose(fitted.t, ref.t, rtol=1e-3)  # a request may turn the fit on, too
+    with pytest.raises(InvalidInputError) as info:
+        estimator.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))], views=4)
+    assert info.value.code == "invalid_views" and "one of (1, 3, 5, 7)" in str(info.value)
