@@ -73,12 +73,17 @@ def detection_dicts(detections: Iterable[Any]) -> list[dict[str, Any]]:
 
 
 def request_dict(camera: Any, detections: Iterable[Any], min_confidence: float | None = None,
-                 image_id: str | None = None) -> dict[str, Any]:
+                 image_id: str | None = None, views: int | None = None, box_fit: bool | None = None) -> dict[str, Any]:
+    """The REST request fields; None leaves a field out (the server's default)."""
     body: dict[str, Any] = {"camera": camera_dict(camera), "detections": detection_dicts(detections)}
     if min_confidence is not None:
         body["min_confidence"] = float(min_confidence)
     if image_id is not None:
         body["image_id"] = image_id
+    if views is not None:
+        body["views"] = int(views)
+    if box_fit is not None:
+        body["box_fit"] = bool(box_fit)
     return body
 
 
@@ -102,11 +107,12 @@ class HttpPoseClient:
         self._http.close()
 
     def _post(self, path: str, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
-              min_confidence: float | None, image_id: str | None, timeout_ms: float | None, encoding: str) -> Any:
+              min_confidence: float | None, image_id: str | None, timeout_ms: float | None, encoding: str,
+              views: int | None, box_fit: bool | None) -> Any:
         import base64
         import json
 
-        body = request_dict(camera, detections, min_confidence, image_id)
+        body = request_dict(camera, detections, min_confidence, image_id, views, box_fit)
         data = _image_bytes(image)
         headers = {"X-Request-Timeout-Ms": str(timeout_ms)} if timeout_ms is not None else {}
         if encoding == "multipart":
@@ -134,17 +140,19 @@ class HttpPoseClient:
 
     def estimate(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                  min_confidence: float | None = None, image_id: str | None = None,
-                 timeout_ms: float | None = None, encoding: str = "multipart") -> dict[str, Any]:
-        """POST /v1/poses -> {"poses", "rejected", "timings_ms", "model", "min_confidence", "image_id"}."""
+                 timeout_ms: float | None = None, encoding: str = "multipart", *,
+                 views: int | None = None, box_fit: bool | None = None) -> dict[str, Any]:
+        """POST /v1/poses -> {"poses", "rejected", "timings_ms", "model", "min_confidence", "image_id"}.
+        views, box_fit: this request's crop views and box fit (None: the server's defaults)."""
         return self._post("/v1/poses", image, camera, detections, min_confidence, image_id, timeout_ms,
-                          encoding).json()
+                          encoding, views, box_fit).json()
 
     def render(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                min_confidence: float | None = None, timeout_ms: float | None = None,
-               encoding: str = "multipart") -> bytes:
+               encoding: str = "multipart", *, views: int | None = None, box_fit: bool | None = None) -> bytes:
         """POST /v1/poses/render -> PNG bytes."""
         return self._post("/v1/poses/render", image, camera, detections, min_confidence, None, timeout_ms,
-                          encoding).content
+                          encoding, views, box_fit).content
 
     def objects(self) -> list[dict[str, Any]]:
         return self._check(self._http.get("/v1/objects")).json()["objects"]
@@ -218,8 +226,9 @@ class GrpcPoseClient:
         self._channel.close()
 
     def request(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
-                min_confidence: float | None = None, image_id: str | None = None) -> Any:
-        """Build an EstimatePosesRequest message."""
+                min_confidence: float | None = None, image_id: str | None = None, *,
+                views: int | None = None, box_fit: bool | None = None) -> Any:
+        """Build an EstimatePosesRequest message (None leaves a field unset: the server's default)."""
         c = self.contract
         cam = camera_dict(camera)
         if "K" in cam:
@@ -231,6 +240,10 @@ class GrpcPoseClient:
         kwargs: dict[str, Any] = {}
         if min_confidence is not None:
             kwargs["min_confidence"] = float(min_confidence)
+        if views is not None:
+            kwargs["views"] = int(views)
+        if box_fit is not None:
+            kwargs["box_fit"] = bool(box_fit)
         return c.EstimatePosesRequest(image=_image_bytes(image), camera=camera_msg, detections=dets,
                                       image_id=image_id or "", **kwargs)
 
@@ -242,15 +255,17 @@ class GrpcPoseClient:
 
     def estimate(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                  min_confidence: float | None = None, image_id: str | None = None,
-                 timeout_s: float | None = None) -> dict[str, Any]:
+                 timeout_s: float | None = None, *, views: int | None = None,
+                 box_fit: bool | None = None) -> dict[str, Any]:
         """EstimatePoses -> the REST answer shape."""
-        req = self.request(image, camera, detections, min_confidence, image_id)
+        req = self.request(image, camera, detections, min_confidence, image_id, views=views, box_fit=box_fit)
         return response_dict(self._call(self._estimate, req, timeout_s))
 
     def render(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
-               min_confidence: float | None = None, timeout_s: float | None = None) -> tuple[bytes, dict[str, Any]]:
+               min_confidence: float | None = None, timeout_s: float | None = None, *, views: int | None = None,
+               box_fit: bool | None = None) -> tuple[bytes, dict[str, Any]]:
         """RenderPoses -> (PNG bytes, answer)."""
-        req = self.request(image, camera, detections, min_confidence)
+        req = self.request(image, camera, detections, min_confidence, views=views, box_fit=box_fit)
         resp = self._call(self._render, req, timeout_s)
         return resp.png, response_dict(resp.result)
 

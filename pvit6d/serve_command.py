@@ -56,6 +56,10 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--grpc", default=None, metavar="TARGET", help="gRPC HOST:PORT instead of REST")
     parser.add_argument("--render", default=None, metavar="OUT.png", help="also write the overlay picture")
     parser.add_argument("--min-confidence", type=float, default=None, help="threshold for this request")
+    parser.add_argument("--views", type=int, default=None, help="crop views per detection for this request "
+                        "(1, 3, 5 or 7; default: the server's)")
+    parser.add_argument("--box-fit", default=None, choices=("true", "false"),
+                        help="box fit for this request (default: the server's)")
     parser.add_argument("--token", default=None, help="bearer token (default: $PVIT6D_API_TOKEN)")
     parser.add_argument("--grpc-ca", default=None, metavar="PEM", help="CA certificate: use TLS for --grpc")
     parser.add_argument("--timeout", type=float, default=60.0, help="seconds (default 60)")
@@ -87,21 +91,23 @@ def run_predict(args: argparse.Namespace) -> int:
         print(f"pvit6d predict: {exc}", file=sys.stderr)
         return 2
     token = args.token or os.environ.get("PVIT6D_API_TOKEN") or None
+    options = {"views": args.views, "box_fit": None if args.box_fit is None else args.box_fit == "true"}
     try:
         if args.grpc:
             ca = Path(args.grpc_ca).read_bytes() if args.grpc_ca else None
             with GrpcPoseClient(args.grpc, token=token, timeout_s=args.timeout, root_certificates=ca) as client:
                 if args.render:
-                    png, answer = client.render(image, camera, detections, args.min_confidence)
+                    png, answer = client.render(image, camera, detections, args.min_confidence, **options)
                     Path(args.render).write_bytes(png)
                 else:
-                    answer = client.estimate(image, camera, detections, args.min_confidence)
+                    answer = client.estimate(image, camera, detections, args.min_confidence, **options)
         else:
             url = args.url or "http://127.0.0.1:8000"
             with HttpPoseClient(url, token=token, timeout_s=args.timeout) as client:
-                answer = client.estimate(image, camera, detections, args.min_confidence)
+                answer = client.estimate(image, camera, detections, args.min_confidence, **options)
                 if args.render:
-                    Path(args.render).write_bytes(client.render(image, camera, detections, args.min_confidence))
+                    png = client.render(image, camera, detections, args.min_confidence, **options)
+                    Path(args.render).write_bytes(png)
     except PoseServiceError as exc:
         print(f"pvit6d predict: the service answered {exc.status} {exc.code}: {exc.message}", file=sys.stderr)
         return 1

@@ -14,6 +14,7 @@ from typing import Any
 
 import numpy as np
 
+from pvit6d.geometry.crop_views import VIEW_COUNTS
 from pvit6d.inference import Detection
 from service.errors import invalid
 
@@ -28,7 +29,8 @@ class PoseRequest:
     """One image with its camera and detections.
 
     image: encoded PNG/JPEG bytes; cam_K (3, 3) float64 px; deadline: time.monotonic() seconds or
-    None; min_confidence: None means the server default; image_id: echoed back.
+    None; min_confidence, views (crops per detection) and box_fit: None means the server default;
+    image_id: echoed back.
     """
 
     image: bytes
@@ -38,6 +40,8 @@ class PoseRequest:
     image_id: str | None = None
     deadline: float | None = None
     transport: str = "internal"
+    views: int | None = None
+    box_fit: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -115,7 +119,8 @@ def camera_matrix(fx: Any = None, fy: Any = None, cx: Any = None, cy: Any = None
 
 def build_request(image: bytes, cam_K: np.ndarray, detections: Sequence[tuple[int, Sequence[float], float | None]],
                   *, max_detections: int, min_confidence: float | None = None, image_id: Any = None,
-                  deadline: float | None = None, transport: str = "internal") -> PoseRequest:
+                  deadline: float | None = None, transport: str = "internal", views: int | None = None,
+                  box_fit: bool | None = None) -> PoseRequest:
     """Check the values of a request and build it. detections: (obj_id, bbox x, y, w, h px, score)."""
     if len(detections) > max_detections:
         raise invalid("too_many_detections",
@@ -136,6 +141,9 @@ def build_request(image: bytes, cam_K: np.ndarray, detections: Sequence[tuple[in
                                             f"got {cam_K.tolist()}")
     if min_confidence is not None and not (0.0 <= min_confidence <= 1.0):
         raise invalid("invalid_min_confidence", f"min_confidence must be in [0, 1], got {min_confidence!r}")
+    if views is not None and views not in VIEW_COUNTS:
+        raise invalid("invalid_views", f"views must be one of {', '.join(map(str, VIEW_COUNTS))} (crops per "
+                                       f"detection), got {views!r}")
     return PoseRequest(image=image, cam_K=cam_K, detections=tuple(dets), min_confidence=min_confidence,
                        image_id=None if image_id is None else str(image_id), deadline=deadline,
-                       transport=transport)
+                       transport=transport, views=views, box_fit=box_fit)

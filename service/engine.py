@@ -38,7 +38,8 @@ class Estimator(Protocol):
     @property
     def model_info(self) -> dict[str, Any]: ...
 
-    def prepare(self, image: Any, cam_K: Any, detections: Sequence[Any]) -> tuple[list[Any], list[Any]]: ...
+    def prepare(self, image: Any, cam_K: Any, detections: Sequence[Any], views: int | None = None,
+                box_fit: bool | None = None) -> tuple[list[Any], list[Any]]: ...
 
     def predict(self, rois: Sequence[Any]) -> list[Any]: ...
 
@@ -200,11 +201,12 @@ class Engine:
 
         return await self._submit(run)
 
-    async def prepare(self, image: Any, cam_K: Any, detections: Sequence[Any]) -> tuple[list[Any], list[Any]]:
+    async def prepare(self, image: Any, cam_K: Any, detections: Sequence[Any], views: int | None = None,
+                      box_fit: bool | None = None) -> tuple[list[Any], list[Any]]:
         """Crop on the worker (CUDA); raises what the estimator's prepare raises."""
         est = self.estimator
         assert est is not None
-        return await self._submit(lambda: est.prepare(image, cam_K, detections))
+        return await self._submit(lambda: est.prepare(image, cam_K, detections, views=views, box_fit=box_fit))
 
     def stop(self, timeout: float = 5.0) -> None:
         """Finish the queued jobs, end the worker, wait up to `timeout` s for it."""

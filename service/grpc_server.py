@@ -91,7 +91,9 @@ def parse_request(contract: Contract, raw: bytes, settings: ServiceSettings, dea
     dets = [(d.obj_id, list(d.bbox), d.score if d.HasField("score") else None) for d in msg.detections]
     return build_request(msg.image, K, dets, max_detections=settings.max_detections,
                          min_confidence=msg.min_confidence if msg.HasField("min_confidence") else None,
-                         image_id=msg.image_id or None, deadline=deadline, transport="grpc")
+                         image_id=msg.image_id or None, deadline=deadline, transport="grpc",
+                         views=msg.views if msg.HasField("views") else None,
+                         box_fit=msg.box_fit if msg.HasField("box_fit") else None)
 
 
 def result_message(contract: Contract, result: PoseResult) -> Any:

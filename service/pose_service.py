@@ -9,6 +9,7 @@ times partition the request's time here and come back in `timings_ms`.
 from __future__ import annotations
 
 import asyncio
+import functools
 import logging
 import time
 from collections.abc import Callable
@@ -143,11 +144,11 @@ class PoseService:
         try:
             if self.engine.prepare_on_worker:
                 rois, rejections = await self._with_deadline(
-                    self.engine.prepare(image, req.cam_K, req.detections), req.deadline)
+                    self.engine.prepare(image, req.cam_K, req.detections, req.views, req.box_fit), req.deadline)
             else:
-                est = self.engine.estimator
-                rois, rejections = await self._with_deadline(
-                    loop.run_in_executor(self.pool, est.prepare, image, req.cam_K, req.detections), req.deadline)
+                prepare = functools.partial(self.engine.estimator.prepare, image, req.cam_K, req.detections,
+                                            views=req.views, box_fit=req.box_fit)
+                rois, rejections = await self._with_deadline(loop.run_in_executor(self.pool, prepare), req.deadline)
         except InvalidInputError as exc:
             raise ServiceError(ErrorKind.INVALID_INPUT, exc.code, str(exc)) from None
         t2 = time.monotonic()

@@ -195,7 +195,8 @@ async def parse_pose_request(request: Request, settings: ServiceSettings, deadli
     K = camera_matrix(cam.fx, cam.fy, cam.cx, cam.cy, K=cam.K)
     return build_request(image, K, [(d.obj_id, d.bbox, d.score) for d in body_model.detections],
                          max_detections=settings.max_detections, min_confidence=body_model.min_confidence,
-                         image_id=body_model.image_id, deadline=deadline, transport="rest")
+                         image_id=body_model.image_id, deadline=deadline, transport="rest",
+                         views=body_model.views, box_fit=body_model.box_fit)
 
 
 def poses_body(result: PoseResult) -> dict[str, Any]:

@@ -52,6 +52,7 @@ class StubEstimator:
         self.hang_s = 0.0
         self.batches: list[int] = []
         self.seen: list[Any] = []
+        self.last_options: dict[str, Any] | None = None  # views and box_fit of the last prepare
         self._lock = threading.Lock()
 
     @property
@@ -64,7 +65,9 @@ class StubEstimator:
         if self.warmup_gate is not None:
             self.warmup_gate.wait()
 
-    def prepare(self, image: np.ndarray, cam_K: Any, detections: Sequence[Any]) -> tuple[list[Any], list[Any]]:
+    def prepare(self, image: np.ndarray, cam_K: Any, detections: Sequence[Any], views: int | None = None,
+                box_fit: bool | None = None) -> tuple[list[Any], list[Any]]:
+        self.last_options = {"views": views, "box_fit": box_fit}
         K = np.asarray(cam_K, np.float64)
         if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
             raise InvalidInputError("invalid_intrinsics", "stub: bad K")

@@ -135,6 +135,9 @@ CASES = [
          fields=with_fields(detections=[dict(GOOD_DETS[0]) for _ in range(17)])),
     Case("threshold out of range", 400, "INVALID_ARGUMENT", "invalid_min_confidence",
          fields=with_fields(min_confidence=1.5)),
+    Case("views not a crop count", 400, "INVALID_ARGUMENT", "invalid_views", fields=with_fields(views=4)),
+    Case("box_fit as a string", 400, "INVALID_ARGUMENT", "invalid_request", rest_only=True,
+         fields=with_fields(box_fit="yes")),
     Case("missing camera", 400, "INVALID_ARGUMENT", "invalid_request", fields=with_fields(camera=None)),
     Case("camera without cy", 400, "INVALID_ARGUMENT", "invalid_request", rest_only=True,
          fields=with_fields(camera={"fx": 1.0, "fy": 1.0, "cx": 1.0})),
@@ -199,8 +202,9 @@ def grpc_bytes(case: Case) -> bytes:
         else:
             kwargs["camera"] = c.Camera(pinhole=c.Pinhole(**cam))
     kwargs["detections"] = [c.Detection(obj_id=d["obj_id"], bbox=d["bbox"]) for d in f.get("detections", [])]
-    if "min_confidence" in f:
-        kwargs["min_confidence"] = f["min_confidence"]
+    for key in ("min_confidence", "views"):
+        if key in f:
+            kwargs[key] = f[key]
     return c.EstimatePosesRequest(**kwargs).SerializeToString()
 
 

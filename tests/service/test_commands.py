@@ -54,6 +54,26 @@ def test_predict_reports_bad_arguments_and_service_errors(server, inputs, tmp_pa
     bad.write_bytes(b"GIF89a....")
     rc = predict([str(bad), "--camera", "300,300,160,120", "--detections", str(dets), "--url", server.http_url])
     assert rc == 1 and "unsupported_image_format" in capsys.readouterr().err
+    rc = predict([str(image), "--camera", "300,300,160,120", "--detections", str(dets), "--url", server.http_url,
+                  "--views", "4"])
+    assert rc == 1 and "invalid_views" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("transport", ["http", "grpc"])
+def test_predict_sends_views_and_box_fit(server, inputs, capsys, transport):
+    """--views and --box-fit travel with the request: the answer is the one the client library gets."""
+    from pvit6d.client import GrpcPoseClient, HttpPoseClient
+
+    image, dets = inputs
+    where = ["--url", server.http_url] if transport == "http" else ["--grpc", server.grpc_target]
+    assert predict([str(image), "--camera", "300,300,160,120", "--detections", str(dets), *where,
+                    "--views", "5", "--box-fit", "false"]) == 0
+    answer = json.loads(capsys.readouterr().out)
+    client = HttpPoseClient(server.http_url) if transport == "http" else GrpcPoseClient(server.grpc_target)
+    with client:
+        want = client.estimate(image, (300, 300, 160, 120), json.loads(dets.read_text()), views=5, box_fit=False)
+    for got, ref in zip(answer["poses"], want["poses"], strict=True):
+        np.testing.assert_allclose(got["t"], ref["t"], rtol=1e-6)
 
 
 def test_serve_refuses_invalid_settings_before_starting(capsys, tmp_path):

@@ -287,9 +287,9 @@ def test_on_cuda_the_crops_are_made_on_the_engine_thread(checkpoint_dir):
         stub.device.type = kind
         real = stub.prepare
 
-        def prepare(*args: Any, _real: Any = real, _kind: str = kind) -> Any:
+        def prepare(*args: Any, _real: Any = real, _kind: str = kind, **kwargs: Any) -> Any:
             threads[_kind].append(threading.current_thread().name)
-            return _real(*args)
+            return _real(*args, **kwargs)
 
         stub.prepare = prepare  # type: ignore[method-assign]
         srv = ServerThread(server_settings(checkpoint_dir), load=lambda s=stub: s).start()

@@ -20,6 +20,7 @@ from service.rest_schemas import ObjectsResponse, PosesResponse
 from tests.service import images
 from tests.service.conftest import server_settings
 from tests.service.server_thread import ServerThread
+from tests.service.stub_estimator import StubEstimator
 
 DETECTIONS = [
     {"obj_id": 1, "bbox": [40.0, 50.0, 60.0, 40.0], "score": 0.9},
@@ -86,6 +87,40 @@ def test_served_poses_equal_the_estimator_run_directly(server, checkpoint_dir, i
         want = np.concatenate([e.R.reshape(-1), e.t, e.quaternion, [e.confidence]])
         np.testing.assert_allclose(got[e.detection], want, atol=1e-4)
     assert [(r.detection, r.reason) for r in rejected] == [(r["detection"], r["reason"]) for r in served["rejected"]]
+
+
+def test_a_request_may_choose_its_views_and_box_fit(server, checkpoint_dir, image_bytes):
+    """views and box_fit of a request reach the estimator's prepare over REST (both encodings) and gRPC,
+    unset ones as None (the estimator's defaults); the served poses equal the estimator's run directly
+    with those options."""
+    stub = StubEstimator()
+    srv = ServerThread(server_settings(checkpoint_dir), load=lambda: stub).start()
+    try:
+        with HttpPoseClient(srv.http_url) as http, GrpcPoseClient(srv.grpc_target) as rpc:
+            for call in (lambda **kw: http.estimate(image_bytes, images.CAMERA, DETECTIONS, **kw),
+                         lambda **kw: http.estimate(image_bytes, images.CAMERA, DETECTIONS, encoding="json", **kw),
+                         lambda **kw: rpc.estimate(image_bytes, images.CAMERA, DETECTIONS, **kw)):
+                call(views=3, box_fit=False)
+                assert stub.last_options == {"views": 3, "box_fit": False}
+                call(box_fit=True)
+                assert stub.last_options == {"views": None, "box_fit": True}
+                call()
+                assert stub.last_options == {"views": None, "box_fit": None}
+    finally:
+        srv.stop()
+    est = PoseEstimator.from_checkpoint(checkpoint_dir, device="cpu", precision="fp32")
+    rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
+    dets = [Detection(d["obj_id"], tuple(d["bbox"]), d.get("score")) for d in DETECTIONS]
+    direct, _ = est.estimate(rgb, images.K, dets, views=7, box_fit=False)
+    with HttpPoseClient(server.http_url) as http, GrpcPoseClient(server.grpc_target) as rpc:
+        answers = {"rest": http.estimate(image_bytes, images.CAMERA, DETECTIONS, views=7, box_fit=False),
+                   "grpc": rpc.estimate(image_bytes, images.CAMERA, DETECTIONS, views=7, box_fit=False)}
+    for name, answer in answers.items():
+        got = pose_arrays(answer)
+        assert sorted(got) == [e.detection for e in direct], name
+        for e in direct:
+            want = np.concatenate([e.R.reshape(-1), e.t, e.quaternion, [e.confidence]])
+            np.testing.assert_allclose(got[e.detection], want, atol=1e-4, err_msg=name)
 
 
 @pytest.mark.parametrize("transport", ["rest", "grpc"])
