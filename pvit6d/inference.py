@@ -3,12 +3,13 @@
 Two steps, so a server can batch RoIs of many requests into one forward pass:
   prepare(image, cam_K, detections) -> RoIInputs (one per usable detection) + Rejections
   predict(rois)                      -> PoseEstimates, one per RoI, same order
-`estimate` does both for one image. With test-time views (geometry/crop_views.py; one view by
+`estimate` does both for one image. With test-time crop views (geometry/crop_views.py; one view by
 default) each RoI holds several crops of its detection, and `predict` combines their poses into one.
-`predict` ends with the box fit (geometry/box_fit.py) unless the
-estimator is made with box_fit=None: the translation is moved toward the one that makes the projected
-object fit its detection box, which helps with tight boxes (the default evaluation's visible boxes) and
-less, or not at all, with loose ones. On CUDA the image is uploaded once and all its RoIs are cropped
+`predict` ends with the box fit (geometry/box_fit.py) for the RoIs prepared with it (on unless the
+estimator is made with box_fit=None; `prepare` may choose otherwise per request, as it may the views):
+the translation is moved toward the one that makes the projected object fit its detection box, which
+helps with tight boxes (the default evaluation's visible boxes) and less, or not at all, with loose
+ones. On CUDA the image is uploaded once and all its RoIs are cropped
 on the GPU; on the CPU each RoI is cropped with cv2.warpAffine. Both follow geometry/roi.py.
 """
 
@@ -74,7 +75,7 @@ class Rejection:
 @dataclass(frozen=True)
 class RoIInput:
     """One prepared detection, ready to be batched with others (of any image) into `predict`: its crops,
-    one per test-time view (V = the estimator's `views.count`, 1 by default; view 0 is the box itself)."""
+    one per test-time view (V views as chosen in `prepare`, 1 by default; view 0 is the box itself)."""
 
     detection: int
     obj_id: int
@@ -231,16 +232,16 @@ class PoseEstimator:
         crops = (crops - self._mean) / self._std
         rois = []
         for k, (i, det, bbox) in enumerate(accepted):
-            views = geo[k * V:(k + 1) * V]
+            own = geo[k * V:(k + 1) * V]
             rois.append(RoIInput(
                 detection=i,
                 obj_id=det.obj_id,
                 obj_index=self.objects.index(det.obj_id),
                 crops=crops[k * V:(k + 1) * V],
                 cam_K=K,
-                centers=tuple(g[0] for g in views),
-                sides=tuple(g[1] for g in views),
-                focals=tuple(g[2] for g in views),
+                centers=tuple(g[0] for g in own),
+                sides=tuple(g[1] for g in own),
+                focals=tuple(g[2] for g in own),
                 bbox=(float(bbox[0]), float(bbox[1]), float(bbox[2]), float(bbox[3])),
                 image_size=size,
                 box_fit=fit,
