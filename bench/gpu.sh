@@ -3,9 +3,11 @@
 #   1. the card (nvidia-smi: name, memory, driver) and the software versions;
 #   2. model RoIs/s for variants s and b, fp32 and bf16, batch 1/8/32/128 (bench/model.py);
 #   3. the service benchmark on CUDA (bench/service.py: engine only, service REST/gRPC, batching off,
-#      LitServe), with the bundled default model, or a random-weight variant s without one.
+#      LitServe), with the bundled default model, or a random-weight variant s without one;
+#   4. what test-time crop views cost with the bundled model: 32 detections at 1/3/5/7 views
+#      (bench/crop_views.py).
 # Every figure is written as JSON into $OUT (default ./bench-out): card.json, model.json, service.json,
-# summary.json (the card's name beside the headline figures).
+# crop_views.json, summary.json (the card's name beside the headline figures).
 #
 # Without a usable GPU (or with PVIT6D_BENCH_CPU=1) it runs a reduced mode on the CPU (tiny sizes,
 # ~2 min) writing the same files, so that the script itself is tested (tests/bench/test_gpu_sh.py).
@@ -63,13 +65,21 @@ else
   timeout 300 "$PY" bench/service.py --device cpu --quick --json "$OUT/service.json"
 fi
 
-# 4. the summary: the card's name beside the headline figures
+# 4. the cost of test-time crop views
+if [ "$mode" = gpu ]; then
+  timeout 120 "$PY" bench/crop_views.py --device cuda --repeats 10 --json "$OUT/crop_views.json"
+else
+  timeout 120 "$PY" bench/crop_views.py --device cpu --rois 4 --repeats 1 --json "$OUT/crop_views.json"
+fi
+
+# 5. the summary: the card's name beside the headline figures
 "$PY" - "$OUT" "$(( $(date +%s) - start ))" <<'EOF'
 import json, os, sys
 out, seconds = sys.argv[1], int(sys.argv[2])
 card = json.load(open(os.path.join(out, "card.json")))
 model = json.load(open(os.path.join(out, "model.json")))
 service = json.load(open(os.path.join(out, "service.json")))
+views = json.load(open(os.path.join(out, "crop_views.json")))
 rows = model.get("inference", [])
 summary = {
     "card": card["card"], "mode": card["mode"], "seconds": seconds,
@@ -77,6 +87,7 @@ summary = {
     "service_capacity_rois_per_s": service["capacity"], "engine_only_rois_per_s": service["engine"]["rois_per_s"],
     "service_ratios": service["ratios"], "service_targets_met": service["targets_met"],
     "service_model": service["model"],
+    "crop_views_ms": {f"{r['views']} views, {views['rois']} detections": r["ms"] for r in views["rows"]},
 }
 json.dump(summary, open(os.path.join(out, "summary.json"), "w"), indent=1)
 print(json.dumps(summary, indent=1))

@@ -432,6 +432,7 @@ def run_train(args: Any) -> int:
     if int(os.environ.get("RANK", "0")) == 0:
         print(f"best checkpoint: {best}")
     if dist.is_initialized():
+        dist.barrier()  # no rank tears the group down while another still talks to it (gloo aborts then)
         dist.destroy_process_group()
     return 0
 

@@ -38,8 +38,11 @@ def test_gpu_sh_runs_in_its_reduced_cpu_mode_and_writes_every_figure(tmp_path):
     assert {"service_rest_vs_engine", "service_rest_vs_litserve", "service_rest_batching_on_vs_off",
             "p99_service_rest_over_litserve"} <= set(service["ratios"])
     assert len(service["load_avg_start"]) == 3 and len(service["load_avg_end"]) == 3
+    views = json.loads((out / "crop_views.json").read_text())
+    assert views["device"] == "cpu" and [r["views"] for r in views["rows"]] == [1, 3, 5, 7]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["card"] == card["card"] and summary["model_rois_per_s"]
+    assert len(summary["crop_views_ms"]) == 4 and all(v > 0 for v in summary["crop_views_ms"].values())
     assert summary["service_capacity_rois_per_s"] == service["capacity"]
     assert seconds < 480  # the GPU run must finish in under 8 minutes; the reduced one well within it
 
