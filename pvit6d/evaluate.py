@@ -174,7 +174,8 @@ def add_evaluate_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-box-fit", action="store_true",
                    help="keep the network's translation (no fit of the projected object to its box)")
     p.add_argument("--views", type=int, default=1, choices=VIEW_COUNTS,
-                   help="test-time views: crops per detection whose poses are combined (default 1)")
+                   help="test-time crop views per detection whose poses are combined: 3 adds two crops turned "
+                        "by +-15 degrees, 5 two scaled by 1 +- 0.1, 9 four shifted by 0.1 (default 1)")
 
 
 def run_evaluate(args: argparse.Namespace) -> int:

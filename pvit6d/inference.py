@@ -27,7 +27,14 @@ from pvit6d.device import resolve_device, resolve_dtype
 from pvit6d.geometry.allocentric import allocentric_to_egocentric, egocentric_to_allocentric
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT, BoxFit, fit_translation_to_box
 from pvit6d.geometry.camera import InvalidIntrinsicsError, check_intrinsics
-from pvit6d.geometry.crop_views import SINGLE_VIEW, CropViews, combine_view_poses, view_boxes
+from pvit6d.geometry.crop_views import (
+    SINGLE_VIEW,
+    CropViews,
+    combine_view_poses,
+    turn_crop_affine,
+    undo_crop_turn,
+    view_boxes,
+)
 from pvit6d.geometry.roi import (
     InvalidBoxError,
     bbox_overlaps_image,
@@ -85,6 +92,7 @@ class RoIInput:
     centers: tuple[tuple[float, float], ...]  # V RoI centres, px
     sides: tuple[float, ...]  # V RoI sides, px
     focals: tuple[float, ...]  # V SIZP focal lengths, px
+    angles: tuple[float, ...]  # V in-plane turns of the crops, radians (geometry/crop_views.py)
     bbox: tuple[float, float, float, float]  # the detection box x, y, w, h, px
     image_size: tuple[int, int]  # width, height of the full image, px
     box_fit: bool = False  # end with the box fit (the estimator's parameters)
@@ -162,7 +170,8 @@ class PoseEstimator:
                 "weight": self.box_fit.weight, "aspect_tolerance": self.box_fit.aspect_tolerance,
                 "objects_without_hull": [o.obj_id for o in self.objects if o.hull_points is None],
             },
-            "views": {"count": self.views.count, "shift": self.views.shift, "scale": self.views.scale},
+            "views": {"count": self.views.count, "angle": self.views.angle, "scale": self.views.scale,
+                      "shift": self.views.shift},
         }
 
     # -- prepare -----------------------------------------------------------------------------
@@ -181,7 +190,7 @@ class PoseEstimator:
             crop_views = self.views
         else:
             try:
-                crop_views = CropViews(views, shift=self.views.shift, scale=self.views.scale)
+                crop_views = CropViews(views, angle=self.views.angle, scale=self.views.scale, shift=self.views.shift)
             except ValueError as exc:
                 raise InvalidInputError("invalid_views", str(exc)) from exc
         fit = self.box_fit is not None if box_fit is None else bool(box_fit)
@@ -216,13 +225,15 @@ class PoseEstimator:
             return [], rejected
 
         S, V = self.input_size, crop_views.count
-        geo = []  # (centre, side, focal, affine) per view of each accepted detection, detection-major
+        geo = []  # (centre, side, focal, affine, turn) per view of each accepted detection, detection-major
         size = (int(W), int(H))
         for _, _, bbox in accepted:
-            for box in view_boxes(bbox, crop_views) if V > 1 else [bbox]:
+            boxes, turns = view_boxes(bbox, crop_views) if V > 1 else ([bbox], [0.0])
+            for box, turn in zip(boxes, turns, strict=True):
                 center, side = roi_from_bbox(box, self.roi_scale)
+                A = crop_affine(center, side, S)
                 geo.append(((float(center[0]), float(center[1])), float(side), float(sizp_focal(K, box[2:])),
-                            crop_affine(center, side, S)))
+                            turn_crop_affine(A, turn, S) if turn else A, float(turn)))
         if self.device.type == "cuda":
             img = torch.from_numpy(image).to(self.device, non_blocking=True).permute(2, 0, 1).float()
             A = torch.from_numpy(np.stack([g[3] for g in geo]))
@@ -242,6 +253,7 @@ class PoseEstimator:
                 centers=tuple(g[0] for g in own),
                 sides=tuple(g[1] for g in own),
                 focals=tuple(g[2] for g in own),
+                angles=tuple(g[4] for g in own),
                 bbox=(float(bbox[0]), float(bbox[1]), float(bbox[2]), float(bbox[3])),
                 image_size=size,
                 box_fit=fit,
@@ -268,9 +280,11 @@ class PoseEstimator:
             focal=torch.tensor([f for r in rois for f in r.focals], dtype=torch.float64),
             diameter=self._diameters[obj_index].repeat_interleave(counts),
         )
-        R, t = decode_poses(
-            out.rot6d.float().cpu(), out.gamma.float().cpu(), geometry, self.input_size, self._z_mode, self._allocentric
-        )
+        rot6d, gamma = out.rot6d.float().cpu(), out.gamma.float().cpu()
+        angles = torch.tensor([a for r in rois for a in r.angles], dtype=torch.float64)
+        if angles.any():
+            rot6d, gamma = undo_crop_turn(rot6d, gamma, angles, self._roll_axes(geometry))
+        R, t = decode_poses(rot6d, gamma, geometry, self.input_size, self._z_mode, self._allocentric)
         R, t, scores = self._combine_views(R, t, torch.sigmoid(out.conf_logits.float()).cpu(), counts, obj_index)
         fit = torch.tensor([r.box_fit for r in rois]).nonzero()[:, 0]
         if len(fit):
@@ -293,6 +307,15 @@ class PoseEstimator:
                 )
             )
         return results
+
+    def _roll_axes(self, geometry: CropGeometry) -> torch.Tensor:
+        """(N, 3) the axes a turned crop rolls the predicted rotation about: the z axis of an allocentric
+        rotation, else the viewing ray through the RoI centre."""
+        if self._allocentric:
+            return torch.tensor([0.0, 0.0, 1.0], dtype=torch.float64).expand(len(geometry.center), 3)
+        ones = torch.ones_like(geometry.side)[:, None]
+        rays = torch.linalg.solve(geometry.cam_K.double(), torch.cat([geometry.center, ones], 1)[..., None])[..., 0]
+        return rays / rays.norm(dim=1, keepdim=True)
 
     def _combine_views(
         self, R: torch.Tensor, t: torch.Tensor, scores: torch.Tensor, counts: torch.Tensor, obj_index: torch.Tensor,

@@ -30,7 +30,7 @@ SERVE_FLAGS = {  # flag -> (settings field, type, help)
     "--max-queue-rois": ("max_queue_rois", int, "queue bound in RoIs (default 256)"),
     "--min-confidence": ("min_confidence", float, "default confidence threshold (default 0)"),
     "--box-fit": ("box_fit", str, "true | false: fit each translation to its detection box (default true)"),
-    "--views": ("views", int, "1 | 3 | 5 | 7: test-time views per detection (default 1)"),
+    "--views": ("views", int, "1 | 3 | 5 | 9: test-time crop views per detection (default 1)"),
     "--log-level": ("log_level", str, "debug | info | warning | error"),
 }
 
@@ -57,7 +57,7 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--render", default=None, metavar="OUT.png", help="also write the overlay picture")
     parser.add_argument("--min-confidence", type=float, default=None, help="threshold for this request")
     parser.add_argument("--views", type=int, default=None, help="crop views per detection for this request "
-                        "(1, 3, 5 or 7; default: the server's)")
+                        "(1, 3, 5 or 9; default: the server's)")
     parser.add_argument("--box-fit", default=None, choices=("true", "false"),
                         help="box fit for this request (default: the server's)")
     parser.add_argument("--token", default=None, help="bearer token (default: $PVIT6D_API_TOKEN)")

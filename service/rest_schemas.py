@@ -52,7 +52,7 @@ class PoseRequestIn(BaseModel):
     detections: list[DetectionIn]
     min_confidence: float | None = Field(None, description="threshold in [0, 1]; unset: the server default",
                                          json_schema_extra={"minimum": 0, "maximum": 1})
-    views: int | None = Field(None, description="test-time crop views per detection, 1, 3, 5 or 7 (more: slower, "
+    views: int | None = Field(None, description="test-time crop views per detection, 1, 3, 5 or 9 (more: slower, "
                               "usually more accurate); unset: the server's PVIT6D_VIEWS")
     box_fit: bool | None = Field(None, description="fit each translation to its detection box (for tight "
                                  "boxes); unset: the server's PVIT6D_BOX_FIT")

@@ -152,20 +152,38 @@ def test_objects_saved_without_hull_points_are_left_as_the_network_put_them(tmp_
 
 
 def test_crop_views_crop_each_view_box_and_combine_them(estimator, image):
-    """With 7 views each RoI holds the crops of view_boxes (view 0: the box itself, as with one view); the
-    pose is combine_view_poses of the views' own poses and the scores are their mean."""
-    from pvit6d.geometry.crop_views import CropViews, combine_view_poses, view_boxes
+    """With 9 views each RoI holds the crops of view_boxes, turned by turn_crop_affine where they are
+    (view 0: the box itself, as with one view); the pose is combine_view_poses of the views' own poses
+    (each view predicted alone: the unturned ones through a one-view estimator on their boxes) and the
+    scores are their mean."""
+    import dataclasses
 
-    views = CropViews(7)
+    from pvit6d.geometry.crop_views import CropViews, combine_view_poses, turn_crop_affine, view_boxes
+
+    views = CropViews(9)
     multi = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", box_fit=None, views=views)
     single = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", box_fit=None)
     bbox = (300.0, 200.0, 50.0, 70.0)
     rois, _ = multi.prepare(image, K, [Detection(2, bbox)])
     (one,), _ = single.prepare(image, K, [Detection(2, bbox)])
     roi = rois[0]
-    assert roi.crops.shape == (7, 3, multi.input_size, multi.input_size) and len(roi.sides) == 7
+    S = multi.input_size
+    assert roi.crops.shape == (9, 3, S, S) and len(roi.sides) == len(roi.angles) == 9
     assert torch.equal(roi.crops[0], one.crops[0]) and roi.centers[0] == one.centers[0]
-    per_view = [single.estimate(image, K, [Detection(2, tuple(b))])[0][0] for b in view_boxes(np.array(bbox), views)]
+    boxes, turns = view_boxes(np.array(bbox), views)
+    assert np.allclose(roi.angles, turns) and np.count_nonzero(turns) == 2
+    turned = crop_image(image, turn_crop_affine(crop_affine(roi.centers[1], roi.sides[1], S), turns[1], S), S)
+    mean = np.array(estimator.checkpoint.preprocessing.mean) * 255
+    std = np.array(estimator.checkpoint.preprocessing.std) * 255
+    assert np.abs(roi.crops[1].permute(1, 2, 0).numpy() * std + mean - turned).max() < 1e-3
+    per_view = []
+    for k, (box, turn) in enumerate(zip(boxes, turns, strict=True)):
+        if turn:
+            alone = dataclasses.replace(roi, crops=roi.crops[k:k + 1], centers=roi.centers[k:k + 1],
+                                        sides=roi.sides[k:k + 1], focals=roi.focals[k:k + 1], angles=(turn,))
+            per_view.append(multi.predict([alone])[0])
+        else:
+            per_view.append(single.estimate(image, K, [Detection(2, tuple(box))])[0][0])
     assert len({round(float(p.t[2]), 3) for p in per_view}) > 1  # the views do differ
     (combined,) = multi.predict(rois)
     sym = multi.objects[2]
@@ -176,7 +194,7 @@ def test_crop_views_crop_each_view_box_and_combine_them(estimator, image):
     assert np.allclose(combined.R, R_ref[0].numpy(), atol=1e-5)
     assert np.allclose(combined.t, t_ref[0].numpy(), rtol=1e-5)
     assert combined.detected_confidence == pytest.approx(np.mean([p.detected_confidence for p in per_view]), abs=1e-5)
-    assert multi.model_info["views"] == {"count": 7, "shift": 0.1, "scale": 0.1}
+    assert multi.model_info["views"] == {"count": 9, "angle": 15.0, "scale": 0.1, "shift": 0.1}
 
 
 def test_views_and_the_box_fit_may_differ_per_request_within_one_batch(estimator, image):
@@ -187,8 +205,8 @@ def test_views_and_the_box_fit_may_differ_per_request_within_one_batch(estimator
 
     a, _ = estimator.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))], views=3, box_fit=False)
     b, _ = estimator.prepare(image[::-1].copy(), K, [Detection(2, (300.0, 200.0, 50.0, 70.0))])
-    c, _ = estimator.prepare(image, K, [Detection(2, (20.0, 30.0, 90.0, 50.0))], views=7)
-    assert [r.crops.shape[0] for r in a + b + c] == [3, 1, 7] and [r.box_fit for r in a + b + c] == [False, True, True]
+    c, _ = estimator.prepare(image, K, [Detection(2, (20.0, 30.0, 90.0, 50.0))], views=9)
+    assert [r.crops.shape[0] for r in a + b + c] == [3, 1, 9] and [r.box_fit for r in a + b + c] == [False, True, True]
     together = estimator.predict(a + b + c)
     alone = estimator.predict(a) + estimator.predict(b) + estimator.predict(c)
     for x, y in zip(together, alone, strict=True):
@@ -203,4 +221,4 @@ def test_views_and_the_box_fit_may_differ_per_request_within_one_batch(estimator
     assert not np.allclose(fitted.t, ref.t, rtol=1e-3)  # a request may turn the fit on, too
     with pytest.raises(InvalidInputError) as info:
         estimator.prepare(image, K, [Detection(1, (100.0, 120.0, 60.0, 40.0))], views=4)
-    assert info.value.code == "invalid_views" and "one of (1, 3, 5, 7)" in str(info.value)
+    assert info.value.code == "invalid_views" and "one of (1, 3, 5, 9)" in str(info.value)

@@ -14,4 +14,4 @@ def test_the_views_bench_reports_every_count(tmp_path, capsys):
     rows = json.loads(out.read_text())["rows"]
     assert [r["views"] for r in rows] == list(VIEW_COUNTS)
     assert rows[0]["x_one_view"] == 1.0 and all(r["ms"] > 0 for r in rows)
-    assert "| 7 |" in capsys.readouterr().out
+    assert "| 9 |" in capsys.readouterr().out

@@ -39,7 +39,7 @@ def test_gpu_sh_runs_in_its_reduced_cpu_mode_and_writes_every_figure(tmp_path):
             "p99_service_rest_over_litserve"} <= set(service["ratios"])
     assert len(service["load_avg_start"]) == 3 and len(service["load_avg_end"]) == 3
     views = json.loads((out / "crop_views.json").read_text())
-    assert views["device"] == "cpu" and [r["views"] for r in views["rows"]] == [1, 3, 5, 7]
+    assert views["device"] == "cpu" and [r["views"] for r in views["rows"]] == [1, 3, 5, 9]
     summary = json.loads((out / "summary.json").read_text())
     assert summary["card"] == card["card"] and summary["model_rois_per_s"]
     assert len(summary["crop_views_ms"]) == 4 and all(v > 0 for v in summary["crop_views_ms"].values())

@@ -111,5 +111,5 @@ def test_views_reach_the_estimator_and_bad_counts_are_refused(monkeypatch):
     monkeypatch.setenv("PVIT6D_VIEWS", "5")
     assert estimator_loader(load_settings())().views.count == 5
     monkeypatch.setenv("PVIT6D_VIEWS", "4")
-    with pytest.raises(SettingsError, match="PVIT6D_VIEWS: must be one of 1, 3, 5, 7"):
+    with pytest.raises(SettingsError, match="PVIT6D_VIEWS: must be one of 1, 3, 5, 9"):
         load_settings()

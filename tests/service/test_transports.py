@@ -111,10 +111,10 @@ def test_a_request_may_choose_its_views_and_box_fit(server, checkpoint_dir, imag
     est = PoseEstimator.from_checkpoint(checkpoint_dir, device="cpu", precision="fp32")
     rgb = cv2.cvtColor(cv2.imdecode(np.frombuffer(image_bytes, np.uint8), cv2.IMREAD_COLOR), cv2.COLOR_BGR2RGB)
     dets = [Detection(d["obj_id"], tuple(d["bbox"]), d.get("score")) for d in DETECTIONS]
-    direct, _ = est.estimate(rgb, images.K, dets, views=7, box_fit=False)
+    direct, _ = est.estimate(rgb, images.K, dets, views=9, box_fit=False)
     with HttpPoseClient(server.http_url) as http, GrpcPoseClient(server.grpc_target) as rpc:
-        answers = {"rest": http.estimate(image_bytes, images.CAMERA, DETECTIONS, views=7, box_fit=False),
-                   "grpc": rpc.estimate(image_bytes, images.CAMERA, DETECTIONS, views=7, box_fit=False)}
+        answers = {"rest": http.estimate(image_bytes, images.CAMERA, DETECTIONS, views=9, box_fit=False),
+                   "grpc": rpc.estimate(image_bytes, images.CAMERA, DETECTIONS, views=9, box_fit=False)}
     for name, answer in answers.items():
         got = pose_arrays(answer)
         assert sorted(got) == [e.detection for e in direct], name
