@@ -26,7 +26,7 @@ data:
   PVIT6D_MIN_CONFIDENCE: "0"
   # Fits each translation to its detection box; "false" where the detector's boxes are loose.
   PVIT6D_BOX_FIT: "true"
-  # Crops per detection (1, 3, 5, 9): 3 is more accurate for about 2.7x the compute; a request may choose.
+  # Crops per detection (1, 3, 5, 9): 9 is the most accurate, for about 8x the compute; a request may choose.
   PVIT6D_VIEWS: "1"
   PVIT6D_DRAIN_TIMEOUT_S: "30"
   # gRPC clients reconnect every 5 min (GOAWAY), so that their connections spread over new replicas.
