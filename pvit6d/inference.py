@@ -16,7 +16,7 @@ on the GPU; on the CPU each RoI is cropped with cv2.warpAffine. Both follow geom
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -133,9 +133,12 @@ class PoseEstimator:
         self._diameters = torch.tensor([o.diameter for o in self.objects], dtype=torch.float64)
         self.box_fit = box_fit  # the default; a request may turn it on (these parameters, else the defaults)
         self._box_fit_params = box_fit or DEFAULT_BOX_FIT
-        self._hull, self._hull_valid = _padded_hull_points(self.objects)
+        no_hull = np.zeros((0, 3))
+        self._hull, self._hull_valid = _padded(  # the box fit leaves objects saved without hull points alone
+            [no_hull if o.hull_points is None else o.hull_points for o in self.objects], np.zeros(3))
         self.views = views
-        self._sym_R, self._sym_t = _padded_symmetries(self.objects)
+        self._sym_R, _ = _padded([o.sym_R for o in self.objects], np.eye(3))  # identity first, then identities
+        self._sym_t, _ = _padded([o.sym_t for o in self.objects], np.zeros(3))
         self._z_mode = cfg.z_mode
         self._allocentric = cfg.allocentric
 
@@ -170,8 +173,7 @@ class PoseEstimator:
                 "weight": self.box_fit.weight, "aspect_tolerance": self.box_fit.aspect_tolerance,
                 "objects_without_hull": [o.obj_id for o in self.objects if o.hull_points is None],
             },
-            "views": {"count": self.views.count, "angle": self.views.angle, "scale": self.views.scale,
-                      "shift": self.views.shift},
+            "views": asdict(self.views),
         }
 
     # -- prepare -----------------------------------------------------------------------------
@@ -190,7 +192,7 @@ class PoseEstimator:
             crop_views = self.views
         else:
             try:
-                crop_views = CropViews(views, angle=self.views.angle, scale=self.views.scale, shift=self.views.shift)
+                crop_views = replace(self.views, count=views)
             except ValueError as exc:
                 raise InvalidInputError("invalid_views", str(exc)) from exc
         fit = self.box_fit is not None if box_fit is None else bool(box_fit)
@@ -228,8 +230,7 @@ class PoseEstimator:
         geo = []  # (centre, side, focal, affine, turn) per view of each accepted detection, detection-major
         size = (int(W), int(H))
         for _, _, bbox in accepted:
-            boxes, turns = view_boxes(bbox, crop_views) if V > 1 else ([bbox], [0.0])
-            for box, turn in zip(boxes, turns, strict=True):
+            for box, turn in zip(*view_boxes(bbox, crop_views), strict=True):
                 center, side = roi_from_bbox(box, self.roi_scale)
                 A = crop_affine(center, side, S)
                 geo.append(((float(center[0]), float(center[1])), float(side), float(sizp_focal(K, box[2:])),
@@ -374,26 +375,13 @@ class PoseEstimator:
             self.predict(rois * n)
 
 
-def _padded_hull_points(objects: ObjectRegistry) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per class, its hull points padded to one length: (C, N, 3) float64 mm and a (C, N) validity mask
-    (all False for an object saved without hull points, which the box fit then leaves as it is)."""
-    hulls = [np.zeros((0, 3)) if o.hull_points is None else o.hull_points for o in objects]
-    n = max(1, max(len(h) for h in hulls))
-    points = torch.zeros((len(hulls), n, 3), dtype=torch.float64)
-    valid = torch.zeros((len(hulls), n), dtype=torch.bool)
-    for c, h in enumerate(hulls):
-        points[c, : len(h)] = torch.tensor(np.asarray(h, np.float64))
-        valid[c, : len(h)] = True
-    return points, valid
-
-
-def _padded_symmetries(objects: ObjectRegistry) -> tuple[torch.Tensor, torch.Tensor]:
-    """Per class, its symmetries padded with identities to one count: (C, S, 3, 3) rotations and (C, S, 3)
-    mm translations, identity first (test-time views align their poses with them)."""
-    n = max(len(o.sym_R) for o in objects)
-    sym_R = torch.eye(3, dtype=torch.float64).repeat(len(objects), n, 1, 1)
-    sym_t = torch.zeros((len(objects), n, 3), dtype=torch.float64)
-    for c, o in enumerate(objects):
-        sym_R[c, : len(o.sym_R)] = torch.tensor(np.asarray(o.sym_R, np.float64))
-        sym_t[c, : len(o.sym_t)] = torch.tensor(np.asarray(o.sym_t, np.float64))
-    return sym_R, sym_t
+def _padded(per_class: Sequence[np.ndarray], fill: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per class, its (n_c, *item) array padded with `fill` (item-shaped) to one length N = max(1, n_c):
+    a (C, N, *item) float64 tensor and a (C, N) mask of the real entries."""
+    n = max(1, max(len(a) for a in per_class))
+    out = torch.tensor(np.asarray(fill, np.float64)).repeat(len(per_class), n, *([1] * np.ndim(fill)))
+    valid = torch.zeros((len(per_class), n), dtype=torch.bool)
+    for c, a in enumerate(per_class):
+        out[c, : len(a)] = torch.tensor(np.asarray(a, np.float64))
+        valid[c, : len(a)] = True
+    return out, valid

@@ -61,7 +61,7 @@ SINGLE_VIEW = CropViews()
 
 def view_boxes(bbox: np.ndarray, views: CropViews) -> tuple[np.ndarray, np.ndarray]:
     """The (count, 4) boxes (x, y, w, h, px) and (count,) in-plane turns (radians) of the crops of one
-    detection box (4,); the first is the box itself, unturned."""
+    detection box (4,); the first is the box itself (its very values), unturned."""
     x, y, w, h = (float(v) for v in bbox)
     a = math.radians(views.angle)
     moves = [(0.0, 0.0, 1.0, 0.0)]  # (centre shift along x in widths, along y in heights, size factor, turn)
@@ -73,8 +73,9 @@ def view_boxes(bbox: np.ndarray, views: CropViews) -> tuple[np.ndarray, np.ndarr
         s = views.shift
         moves += [(s, 0.0, 1.0, 0.0), (-s, 0.0, 1.0, 0.0), (0.0, s, 1.0, 0.0), (0.0, -s, 1.0, 0.0)]
     cx, cy = x + w / 2, y + h / 2
-    boxes = np.array([(cx + dx * w - f * w / 2, cy + dy * h - f * h / 2, f * w, f * h) for dx, dy, f, _ in moves])
-    return boxes, np.array([m[3] for m in moves])
+    boxes = [(x, y, w, h)] + [(cx + dx * w - f * w / 2, cy + dy * h - f * h / 2, f * w, f * h)
+                              for dx, dy, f, _ in moves[1:]]
+    return np.array(boxes), np.array([m[3] for m in moves])
 
 
 def turn_crop_affine(A: np.ndarray, angle: float, out_size: int) -> np.ndarray:
