@@ -23,7 +23,7 @@ REPO = Path(__file__).resolve().parents[1]
 if str(REPO) not in sys.path:  # `python bench/crop_views.py` from anywhere
     sys.path.insert(0, str(REPO))
 
-from pvit6d.geometry.crop_views import VIEW_COUNTS, CropViews  # noqa: E402
+from pvit6d.geometry.crop_views import VIEW_COUNTS  # noqa: E402
 from pvit6d.inference import Detection, PoseEstimator  # noqa: E402
 
 K = np.array([[572.4, 0.0, 325.3], [0.0, 573.6, 242.0], [0.0, 0.0, 1.0]])  # LM-O's camera
@@ -51,17 +51,15 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     image = np.random.default_rng(1).integers(0, 255, (480, 640, 3), dtype=np.uint8)
-    base = PoseEstimator.from_checkpoint(None, device=args.device, precision="fp32")
-    estimators = {n: PoseEstimator(base.checkpoint, device=args.device, precision="fp32", views=CropViews(n))
-                  for n in VIEW_COUNTS}
-    dets = detections(base, args.rois)
+    est = PoseEstimator.from_checkpoint(None, device=args.device, precision="fp32")
+    dets = detections(est, args.rois)
     best = {n: float("inf") for n in VIEW_COUNTS}
-    for est in estimators.values():  # warm-up
-        est.estimate(image, K, dets)
+    for n in VIEW_COUNTS:  # warm-up
+        est.estimate(image, K, dets, views=n)
     for _ in range(args.repeats):
-        for n, est in estimators.items():
+        for n in VIEW_COUNTS:  # each request chooses its views, as a service client's does
             t0 = time.perf_counter()
-            est.estimate(image, K, dets)
+            est.estimate(image, K, dets, views=n)
             best[n] = min(best[n], time.perf_counter() - t0)
     rows = [{"views": n, "ms": round(1000 * best[n], 1), "x_one_view": round(best[n] / best[1], 2)}
             for n in VIEW_COUNTS]
