@@ -29,6 +29,7 @@ from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT, BoxFit, fit_translation_to_
 from pvit6d.geometry.camera import InvalidIntrinsicsError, check_intrinsics
 from pvit6d.geometry.crop_views import (
     SINGLE_VIEW,
+    VIEW_COUNTS,
     CropViews,
     combine_view_poses,
     turn_crop_affine,
@@ -366,13 +367,18 @@ class PoseEstimator:
         return self.predict(rois), rejected
 
     def warmup(self, batch_sizes: Sequence[int] = (1, 8)) -> None:
-        """Run dummy batches so the first real request pays no start-up cost (allocations, kernels)."""
+        """Run dummy batches so the first real request pays no start-up cost (allocations, kernels): per
+        size n one batch of n crops (rounded up to whole RoIs at the default views), then one RoI at each
+        other view count, so that a request choosing its views pays none either."""
         image = np.zeros((64, 64, 3), np.uint8)
         K = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])
         det = Detection(self.objects.ids[0], (16.0, 16.0, 32.0, 32.0))
         rois, _ = self.prepare(image, K, [det])
         for n in batch_sizes:
-            self.predict(rois * n)
+            self.predict(rois * -(-n // self.views.count))
+        for count in VIEW_COUNTS:
+            if count != self.views.count:
+                self.predict(self.prepare(image, K, [det], views=count)[0])
 
 
 def _padded(per_class: Sequence[np.ndarray], fill: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:

@@ -1,14 +1,17 @@
 """RoI-level dynamic batching in front of the engine.
 
-The unit is the RoI: one request's RoIs may share a forward pass with other requests' RoIs or be
-split across passes. One asyncio task forms batches: it waits until `max_batch_rois` RoIs are queued
-or the oldest queued RoI has waited `max_wait_ms`, takes up to `max_batch_rois` of them (oldest
-first), drops the ones whose deadline has passed (they never reach the device), runs the batch on
-the engine and resolves one future per RoI. While a batch runs, the next one fills up.
+The unit of work is the RoI: one request's RoIs may share a forward pass with other requests' RoIs
+or be split across passes. The unit of capacity is the crop: a RoI of a request at V test-time views
+(pvit6d/geometry/crop_views.py) is V crops in the forward pass, so it counts V against both bounds.
+One asyncio task forms batches: it waits until `max_batch_rois` crops are queued or the oldest queued
+RoI has waited `max_wait_ms`, takes RoIs oldest first while their crops fit in `max_batch_rois` (a
+first RoI always goes, also one larger than the bound), drops the ones whose deadline has passed
+(they never reach the device), runs the batch on the engine and resolves one future per RoI. While
+a batch runs, the next one fills up.
 
-Admission is bounded: `reserve(n)` counts a request's RoIs against `max_queue_rois` from the moment
-it is accepted (before its image is decoded) until they are on the device, and raises an overload
-error at once when they do not fit. A failing batch fails only its own RoIs; the task goes on.
+Admission is bounded: `reserve(crops)` counts a request's crops against `max_queue_rois` from the
+moment it is accepted (before its image is decoded) until they are on the device, and raises an
+overload error at once when they do not fit. A failing batch fails only its own RoIs; the task goes on.
 """
 
 from __future__ import annotations
@@ -45,6 +48,7 @@ class _Queued:
     future: asyncio.Future[RoIResult]
     deadline: float | None
     enqueued_at: float
+    crops: int = 1  # its views: what it counts against max_batch_rois and max_queue_rois
     live: bool = True  # False once taken into a batch, expired or cancelled
 
     @property
@@ -56,16 +60,16 @@ class _Queued:
 
 @dataclass(eq=False)
 class Reservation:
-    """Queue capacity held by one request; released when its RoIs are queued or it fails."""
+    """Queue capacity (crops) held by one request; released when its RoIs are queued or it fails."""
 
     batcher: Batcher
-    rois: int
+    crops: int
     released: bool = field(default=False)
 
     def release(self) -> None:
         if not self.released:
             self.released = True
-            self.batcher._release(self.rois)
+            self.batcher._release(self.crops)
 
 
 def overloaded(retry_after_s: int, message: str) -> ServiceError:
@@ -88,8 +92,8 @@ class Batcher:
         self.max_queue_rois = max_queue_rois
         self.retry_after_s = retry_after_s
         self._queue: collections.deque[_Queued] = collections.deque()
-        self._queued = 0  # live entries in _queue
-        self._reserved = 0  # admitted RoIs not yet queued
+        self._queued = 0  # crops of the live entries in _queue
+        self._reserved = 0  # admitted crops not yet queued
         self._wakeup = asyncio.Event()
         self._task: asyncio.Task[None] | None = None
         self._closed = False
@@ -100,37 +104,42 @@ class Batcher:
     # -- admission ----------------------------------------------------------------------------
     @property
     def load(self) -> int:
-        """RoIs counted against max_queue_rois (reserved + queued)."""
+        """Crops counted against max_queue_rois (reserved + queued)."""
         return self._reserved + self._queued
 
     @property
     def queued(self) -> int:
-        """RoIs waiting in the queue for a batch (admitted RoIs still being decoded are not counted)."""
+        """Crops waiting in the queue for a batch (admitted requests still being decoded are not counted)."""
         return self._queued
 
     def _update_gauge(self) -> None:
         self.metrics.queue_rois.set(self.load)
 
-    def reserve(self, rois: int) -> Reservation:
-        """Hold capacity for `rois` RoIs or raise the overload error (503 / RESOURCE_EXHAUSTED) at once."""
+    def reserve(self, crops: int) -> Reservation:
+        """Hold capacity for `crops` crops (detections x views) or raise the overload error (503 /
+        RESOURCE_EXHAUSTED) at once."""
         if self._failed is not None:
             raise self._failed
-        if self.load + rois > self.max_queue_rois:
-            raise overloaded(self.retry_after_s, f"the queue is full ({self.load} of {self.max_queue_rois} RoIs); "
+        if self.load + crops > self.max_queue_rois:
+            raise overloaded(self.retry_after_s, f"the queue is full ({self.load} of {self.max_queue_rois} crops); "
                                                  f"retry after {self.retry_after_s} s")
-        self._reserved += rois
+        self._reserved += crops
         self._update_gauge()
-        return Reservation(self, rois)
+        return Reservation(self, crops)
 
-    def _release(self, rois: int) -> None:
-        self._reserved -= rois
+    def _release(self, crops: int) -> None:
+        self._reserved -= crops
         self._update_gauge()
 
-    def submit(self, rois: Sequence[Any], deadline: float | None,
-               reservation: Reservation) -> list[asyncio.Future[RoIResult]]:
-        """Queue RoIs (covered by `reservation`, which is released); one future per RoI, in order."""
-        if len(rois) > reservation.rois:
-            raise ValueError(f"{len(rois)} RoIs submitted under a reservation of {reservation.rois}")
+    def submit(self, rois: Sequence[Any], deadline: float | None, reservation: Reservation,
+               crops_per_roi: int = 1) -> list[asyncio.Future[RoIResult]]:
+        """Queue RoIs of `crops_per_roi` crops each (covered by `reservation`, which is released); one
+        future per RoI, in order."""
+        if crops_per_roi < 1:
+            raise ValueError(f"crops_per_roi must be >= 1, got {crops_per_roi}")
+        if len(rois) * crops_per_roi > reservation.crops:
+            raise ValueError(f"{len(rois)} RoIs of {crops_per_roi} crops submitted under a reservation of "
+                             f"{reservation.crops} crops")
         reservation.release()
         if self._failed is not None:
             raise self._failed
@@ -141,11 +150,11 @@ class Batcher:
         futures = []
         for roi in rois:
             fut: asyncio.Future[RoIResult] = loop.create_future()
-            entry = _Queued(roi, fut, deadline, now)
+            entry = _Queued(roi, fut, deadline, now, crops_per_roi)
             fut.add_done_callback(lambda f, e=entry: self._on_done(e, f))
             self._queue.append(entry)
             futures.append(fut)
-        self._queued += len(rois)
+        self._queued += len(rois) * crops_per_roi
         self._update_gauge()
         self._wakeup.set()
         return futures
@@ -155,7 +164,7 @@ class Batcher:
         if not entry.live:
             return
         entry.live = False
-        self._queued -= 1
+        self._queued -= entry.crops
         self._update_gauge()
         if fut.cancelled():
             self.cancelled += 1
@@ -208,19 +217,27 @@ class Batcher:
                 await self._execute(batch)
 
     def _take(self) -> list[_Queued]:
-        """Up to max_batch_rois live entries, oldest first; expired ones are failed, not taken."""
+        """Live entries oldest first while their crops fit in max_batch_rois (the first always goes);
+        expired ones are failed, not taken."""
         now = time.monotonic()
         batch: list[_Queued] = []
-        while self._queue and len(batch) < self.max_batch_rois:
-            entry = self._queue.popleft()
+        crops = 0
+        while self._queue:
+            entry = self._queue[0]
             if not entry.waiting:  # resolved (cancelled, expired): its _on_done does the accounting
+                self._queue.popleft()
                 continue
             if entry.deadline is not None and entry.deadline <= now:
-                entry.future.set_exception(deadline_exceeded())  # _on_done counts it and frees its slot
+                self._queue.popleft()
+                entry.future.set_exception(deadline_exceeded())  # _on_done counts it and frees its crops
                 entry.future.exception()
                 continue
+            if batch and crops + entry.crops > self.max_batch_rois:
+                break
+            self._queue.popleft()
             entry.live = False
-            self._queued -= 1
+            self._queued -= entry.crops
+            crops += entry.crops
             batch.append(entry)
         self._update_gauge()
         return batch
@@ -228,6 +245,7 @@ class Batcher:
     async def _execute(self, batch: list[_Queued]) -> None:
         started = time.monotonic()
         self.metrics.batch_size.observe(len(batch))
+        self.metrics.batch_crops.observe(sum(e.crops for e in batch))
         self.metrics.engine_rois.inc(len(batch))
         try:
             results = await self.engine.predict([e.roi for e in batch])

@@ -44,11 +44,15 @@ class ServiceMetrics:
             ("stage",), buckets=LATENCY_BUCKETS, registry=r)
         self.batch_size = Histogram(
             "pvit6d_batch_size_rois", "RoIs per forward pass.", buckets=BATCH_BUCKETS, registry=r)
+        self.batch_crops = Histogram(
+            "pvit6d_batch_size_crops", "Crops per forward pass (a RoI at V test-time views is V crops).",
+            buckets=BATCH_BUCKETS, registry=r)
         self.batch_duration = Histogram(
             "pvit6d_batch_duration_seconds", "Device time of one forward pass (engine worker).",
             buckets=LATENCY_BUCKETS, registry=r)
         self.queue_rois = Gauge(
-            "pvit6d_queue_rois", "RoIs admitted and not yet on the device (counted against max_queue_rois).",
+            "pvit6d_queue_rois", "Crops (RoIs x views) admitted and not yet on the device (counted against "
+            "max_queue_rois).",
             registry=r)
         self.inflight_requests = Gauge(
             "pvit6d_inflight_requests", "Pose requests being answered.", registry=r)

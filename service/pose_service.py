@@ -1,9 +1,9 @@
 """PoseService: the one entry both transports call. PoseRequest -> PoseResult or ServiceError.
 
-Per request: admission (queue capacity reserved at once, or overload), decode (header checks,
-then PNG/JPEG -> RGB, in the preprocessing pool), preprocess (validation and RoI crops; on the
-worker for CUDA), queue + inference (the batcher), postprocess (threshold, metrics). The stage
-times partition the request's time here and come back in `timings_ms`.
+Per request: admission (queue capacity in crops, detections x views, reserved at once, or overload),
+decode (header checks, then PNG/JPEG -> RGB, in the preprocessing pool), preprocess (validation and
+RoI crops; on the worker for CUDA), queue + inference (the batcher), postprocess (threshold,
+metrics). The stage times partition the request's time here and come back in `timings_ms`.
 """
 
 from __future__ import annotations
@@ -113,16 +113,23 @@ class PoseService:
     # -- the request path ---------------------------------------------------------------------
     async def estimate(self, req: PoseRequest, keep_image: bool = False) -> PoseResult:
         """Answer one request; raises ServiceError. Cancelling the caller drops its queued RoIs."""
+        views = self.settings.views if req.views is None else req.views
+        crops = len(req.detections) * views
+        if crops > self.settings.max_queue_rois:  # could never be admitted, however idle the server
+            raise ServiceError(ErrorKind.INVALID_INPUT, "too_many_crops",
+                               f"{len(req.detections)} detections at {views} views are {crops} crops; this server "
+                               f"queues at most {self.settings.max_queue_rois} (PVIT6D_MAX_QUEUE_ROIS): send fewer "
+                               f"detections or fewer views")
         if not self.accepting:
             raise self.not_ready_reason()
         if req.deadline is not None and req.deadline <= time.monotonic():
             raise deadline_exceeded("the request's deadline had passed on arrival")
-        reservation = self.batcher.reserve(len(req.detections))
+        reservation = self.batcher.reserve(crops)
         self.inflight += 1
         self._idle.clear()
         self.metrics.inflight_requests.inc()
         try:
-            return await self._estimate(req, reservation, keep_image)
+            return await self._estimate(req, reservation, views, keep_image)
         except (ServiceError, asyncio.CancelledError):
             raise
         except Exception:
@@ -135,7 +142,7 @@ class PoseService:
             if self.inflight == 0:
                 self._idle.set()
 
-    async def _estimate(self, req: PoseRequest, reservation: Any, keep_image: bool) -> PoseResult:
+    async def _estimate(self, req: PoseRequest, reservation: Any, views: int, keep_image: bool) -> PoseResult:
         loop = asyncio.get_running_loop()
         t0 = time.monotonic()
         image = await self._with_deadline(loop.run_in_executor(self.pool, decode_image, req.image,
@@ -152,7 +159,7 @@ class PoseService:
         except InvalidInputError as exc:
             raise ServiceError(ErrorKind.INVALID_INPUT, exc.code, str(exc)) from None
         t2 = time.monotonic()
-        results = await self._run_rois(rois, req.deadline, reservation)
+        results = await self._run_rois(rois, req.deadline, reservation, views)
         t4 = time.monotonic()
         first_batch = min((r.batch_started for r in results), default=t2)
         t3 = min(max(first_batch, t2), t4)
@@ -177,11 +184,12 @@ class PoseService:
         except TimeoutError:
             raise deadline_exceeded() from None
 
-    async def _run_rois(self, rois: list[Any], deadline: float | None, reservation: Any) -> list[RoIResult]:
+    async def _run_rois(self, rois: list[Any], deadline: float | None, reservation: Any,
+                        views: int) -> list[RoIResult]:
         if not rois:
             reservation.release()
             return []
-        futures = self.batcher.submit(rois, deadline, reservation)
+        futures = self.batcher.submit(rois, deadline, reservation, crops_per_roi=views)
         try:
             timeout = None if deadline is None else max(0.0, deadline - time.monotonic())
             _, pending = await asyncio.wait(futures, timeout=timeout, return_when=asyncio.FIRST_EXCEPTION)

@@ -46,11 +46,12 @@ class ServiceSettings(BaseSettings):
     grpc_port: int = Field(50051, ge=0, le=65535, description="gRPC port (0: any free port)")
 
     # -- batching -----------------------------------------------------------------------------
-    max_batch_rois: int = Field(32, ge=1, le=4096, description="most RoIs in one forward pass")
+    max_batch_rois: int = Field(32, ge=1, le=4096, description="most crops in one forward pass (a detection "
+                                "at V views is V crops; a single larger RoI still goes alone)")
     max_wait_ms: float = Field(5.0, ge=0.0, le=10_000.0, description="longest time the oldest queued RoI "
                                "waits for a batch to fill")
-    max_queue_rois: int = Field(256, ge=1, description="RoIs admitted but not yet on the device; beyond it "
-                                "requests are rejected at once (503 / RESOURCE_EXHAUSTED)")
+    max_queue_rois: int = Field(256, ge=1, description="crops (detections x views) admitted but not yet on "
+                                "the device; beyond it requests are rejected at once (503 / RESOURCE_EXHAUSTED)")
     retry_after_s: int = Field(1, ge=0, le=3600, description="Retry-After of overload answers")
     watchdog_s: float = Field(60.0, gt=0.0, description="a batch running longer fails its requests and marks "
                               "the service not live")
@@ -59,8 +60,8 @@ class ServiceSettings(BaseSettings):
     box_fit: bool = Field(True, description="move each translation toward the one that makes the projected "
                           "object fit its detection box (pvit6d/geometry/box_fit.py); turn off for loose boxes")
     views: int = Field(1, description="test-time views: crops per detection whose poses are "
-                                       "combined (pvit6d/geometry/crop_views.py); each costs one more "
-                                       "crop in the forward pass, max_batch_rois counts detections")
+                                       "combined (pvit6d/geometry/crop_views.py); a detection counts "
+                                       "as V crops against max_batch_rois and max_queue_rois")
     min_confidence: float = Field(0.0, ge=0.0, le=1.0, description="default confidence threshold; a request "
                                   "may set its own")
 
@@ -177,9 +178,12 @@ class ServiceSettings(BaseSettings):
             problems.append("PVIT6D_HTTP_TLS needs PVIT6D_TLS_CERT and PVIT6D_TLS_KEY")
         if self.http_port == self.grpc_port and self.http_port != 0:
             problems.append(f"PVIT6D_HTTP_PORT and PVIT6D_GRPC_PORT are both {self.http_port}")
-        if self.max_detections > self.max_queue_rois:
-            problems.append(f"PVIT6D_MAX_DETECTIONS ({self.max_detections}) exceeds PVIT6D_MAX_QUEUE_ROIS "
-                            f"({self.max_queue_rois}): such a request could never be admitted")
+        if self.max_detections * self.views > self.max_queue_rois:
+            problems.append(f"PVIT6D_MAX_DETECTIONS ({self.max_detections}) at PVIT6D_VIEWS ({self.views}) is "
+                            f"{self.max_detections * self.views} crops, over PVIT6D_MAX_QUEUE_ROIS "
+                            f"({self.max_queue_rois}): such a request could never be admitted; raise "
+                            f"PVIT6D_MAX_QUEUE_ROIS to {self.max_detections * self.views} or lower "
+                            f"PVIT6D_MAX_DETECTIONS to {self.max_queue_rois // self.views}")
         if problems:
             raise ValueError("; ".join(problems))
         return self

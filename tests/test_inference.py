@@ -95,6 +95,18 @@ def test_model_info_and_warmup(estimator):
     estimator.warmup((1, 3))
 
 
+def test_warmup_runs_its_sizes_in_crops_and_every_other_view_count(estimator, monkeypatch):
+    """At 3 default views, sizes 1 and 8 crops are one and three RoIs; then one RoI at 1, 5 and 9 views."""
+    from pvit6d.geometry.crop_views import CropViews
+
+    est = PoseEstimator(estimator.checkpoint, device="cpu", precision="fp32", views=CropViews(3))
+    seen: list[tuple[int, ...]] = []
+    predict = est.predict
+    monkeypatch.setattr(est, "predict", lambda rois: seen.append(tuple(len(r.crops) for r in rois)) or predict(rois))
+    est.warmup((1, 8))
+    assert seen == [(3,), (3, 3, 3), (1,), (5,), (9,)]
+
+
 def test_missing_default_model_says_so(monkeypatch, tmp_path):
     import pvit6d.inference as inference
 

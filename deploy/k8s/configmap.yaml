@@ -27,6 +27,8 @@ data:
   # Fits each translation to its detection box; "false" where the detector's boxes are loose.
   PVIT6D_BOX_FIT: "true"
   # Crops per detection (1, 3, 5, 9): 9 is the most accurate, for about 8x the compute; a request may choose.
+  # Each detection counts as that many crops against MAX_BATCH_ROIS and MAX_QUEUE_ROIS, so with 9 raise
+  # PVIT6D_MAX_QUEUE_ROIS to 900 (100 detections x 9) or the service refuses to start.
   PVIT6D_VIEWS: "1"
   PVIT6D_DRAIN_TIMEOUT_S: "30"
   # gRPC clients reconnect every 5 min (GOAWAY), so that their connections spread over new replicas.

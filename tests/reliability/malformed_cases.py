@@ -29,6 +29,7 @@ from tests.service.conftest import BODY_LIMIT
 from tests.service.test_bad_inputs import Case, multipart, post_json
 
 MAX_DETECTIONS = 16  # the servers of these checks run with tests/service/conftest.py's limits
+MAX_QUEUE_CROPS = 64
 MAX_PIXELS = 25_000_000
 KNOWN_OBJECTS = (1, 2)
 Rng = np.random.Generator
@@ -481,6 +482,11 @@ def _kinds() -> list[Kind]:
     def _(kd, rng):
         n = int(rng.integers(MAX_DETECTIONS + 1, 4 * MAX_DETECTIONS))
         return case(kd, rng, good_fields(rng, [{"obj_id": 1, "bbox": good_box(rng)} for _ in range(n)]))
+
+    @add("too many crops (detections x views over the queue bound)", I, IA, "too_many_crops")
+    def _(kd, rng):
+        n = int(rng.integers(MAX_QUEUE_CROPS // 9 + 1, MAX_DETECTIONS + 1))  # within MAX_DETECTIONS
+        return case(kd, rng, good_fields(rng, [{"obj_id": 1, "bbox": good_box(rng)} for _ in range(n)], views=9))
 
     @add("threshold out of [0, 1]", I, IA, "invalid_min_confidence")
     def _(kd, rng):

@@ -1,8 +1,8 @@
 """A hypothesis state machine on the RoI batcher (the real Batcher and Engine over the stub estimator):
-random interleavings of requests of 1-6 RoIs, deadlines, client cancellations, a gated or open device
+random interleavings of requests of 1-6 RoIs at 1, 3 or 9 crops each (test-time views), deadlines, client cancellations, a gated or open device
 worker, batches that raise, and time passing. Whatever happens, no RoI is lost (every future ends),
 none is duplicated (no RoI reaches the model twice) and none is misrouted (every answer is the pose of
-its own RoI); the queue ends empty."""
+its own RoI); no batch holds more crops than the bound unless it is a single RoI; the queue ends empty."""
 
 from __future__ import annotations
 
@@ -54,7 +54,9 @@ class BatcherMachine(RuleBasedStateMachine):
         self.stub.gate.set()
         self.rig = Rig(self.stub, max_batch_rois=max_batch, max_wait_ms=max_wait_ms, max_queue_rois=MAX_QUEUE)
         self.loop.run_until_complete(self.rig.__aenter__())
+        self.max_batch = max_batch
         self.requests: dict[int, tuple[list[StubRoI], list[asyncio.Future]]] = {}
+        self.crops: dict[Any, int] = {}  # RoI tag -> its crops
         self.cancelled: set[int] = set()
         self.next_id = 0
         STATS["examples"] += 1
@@ -62,8 +64,9 @@ class BatcherMachine(RuleBasedStateMachine):
     def _run(self, seconds: float) -> None:
         self.loop.run_until_complete(asyncio.sleep(seconds))
 
-    @rule(n=st.integers(1, 6), deadline_ms=st.one_of(st.none(), st.integers(0, 40)))
-    def submit(self, n: int, deadline_ms: int | None) -> None:
+    @rule(n=st.integers(1, 6), views=st.sampled_from([1, 1, 3, 9]),
+          deadline_ms=st.one_of(st.none(), st.integers(0, 40)))
+    def submit(self, n: int, views: int, deadline_ms: int | None) -> None:
         rid = self.next_id
         self.next_id += 1
         rois = [StubRoI(k, 1, 0, (float(rid), float(k), 5.0 + k, 5.0), (rid, k)) for k in range(n)]
@@ -71,17 +74,18 @@ class BatcherMachine(RuleBasedStateMachine):
 
         async def go() -> list[asyncio.Future] | None:
             try:
-                reservation = self.rig.batcher.reserve(n)
+                reservation = self.rig.batcher.reserve(n * views)
             except ServiceError as exc:
-                assert exc.code == "overloaded" and self.rig.batcher.load + n > MAX_QUEUE
+                assert exc.code == "overloaded" and self.rig.batcher.load + n * views > MAX_QUEUE
                 return None
-            return self.rig.batcher.submit(rois, deadline, reservation)
+            return self.rig.batcher.submit(rois, deadline, reservation, crops_per_roi=views)
 
         futures = self.loop.run_until_complete(go())
         if futures is None:
             STATS["refused"] += 1
             return
         self.requests[rid] = (rois, futures)
+        self.crops.update((r.tag, views) for r in rois)
         STATS["rois"] += n
 
     @precondition(lambda self: self.next_id > 0)
@@ -140,6 +144,11 @@ class BatcherMachine(RuleBasedStateMachine):
         assert len(tags) == len(set(tags)), "a RoI reached the model twice"
         known = {r.tag for rois, _ in self.requests.values() for r in rois}
         assert set(tags) <= known
+        start = 0
+        for size in self.stub.batches:  # the model saw its batches in order: cut `seen` into them
+            batch_crops = [self.crops[t] for t in tags[start:start + size]]
+            assert size == 1 or sum(batch_crops) <= self.max_batch, f"a batch of {batch_crops} crops"
+            start += size
         for rid, (rois, fs) in self.requests.items():
             for roi, f in zip(rois, fs, strict=True):
                 if f.cancelled():

@@ -136,6 +136,8 @@ CASES = [
     Case("threshold out of range", 400, "INVALID_ARGUMENT", "invalid_min_confidence",
          fields=with_fields(min_confidence=1.5)),
     Case("views not a crop count", 400, "INVALID_ARGUMENT", "invalid_views", fields=with_fields(views=4)),
+    Case("more crops than the queue holds", 400, "INVALID_ARGUMENT", "too_many_crops",  # 8 x 9 = 72 > 64
+         fields=with_fields(detections=[dict(GOOD_DETS[0]) for _ in range(8)], views=9)),
     Case("box_fit as a string", 400, "INVALID_ARGUMENT", "invalid_request", rest_only=True,
          fields=with_fields(box_fit="yes")),
     Case("missing camera", 400, "INVALID_ARGUMENT", "invalid_request", fields=with_fields(camera=None)),

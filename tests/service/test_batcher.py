@@ -88,6 +88,42 @@ def test_a_request_larger_than_a_batch_is_split_in_order():
     asyncio.run(main())
 
 
+def test_rois_of_several_views_count_their_crops_against_the_batch_and_the_queue():
+    async def main() -> None:
+        stub = StubEstimator()
+        stub.gate = threading.Event()
+        async with Rig(stub, max_batch_rois=8, max_wait_ms=0, max_queue_rois=20) as rig:
+            first = rig.batcher.submit(rois(1, "first"), None, rig.batcher.reserve(1))
+            while not stub.batches:  # on the device, gated: the rest queues up behind it
+                await asyncio.sleep(0.005)
+            nine = rois(2, "nine", start=1)  # 2 RoIs at 9 views: 18 crops, one more than a batch each
+            futs = rig.batcher.submit(nine, None, rig.batcher.reserve(18), crops_per_roi=9)
+            assert rig.batcher.load == 18 and rig.batcher.queued == 18
+            with pytest.raises(ServiceError) as info:
+                rig.batcher.reserve(3)  # 18 + 3 > 20 crops, although only 3 RoIs are queued
+            assert info.value.code == "overloaded" and "18 of 20 crops" in info.value.message
+            held = rig.batcher.reserve(2)
+            with pytest.raises(ValueError, match="2 RoIs of 3 crops submitted under a reservation of 2 crops"):
+                rig.batcher.submit(rois(2, "three", start=3), None, held, crops_per_roi=3)
+            held.release()
+            assert rig.batcher.load == 18
+            futs += rig.batcher.submit(rois(1, "one", start=3), None, rig.batcher.reserve(1))
+            stub.gate.set()
+            results = await asyncio.gather(*first, *futs)
+            assert [r.estimate.detection for r in results] == [0, 1, 2, 3]
+            # a 9-crop RoI is over the bound of 8 and goes alone; the 1-crop RoI cannot join it
+            assert stub.batches == [1, 1, 1, 1]
+            crops = rig.metrics.registry.get_sample_value
+            assert crops("pvit6d_batch_size_crops_sum") == 1 + 9 + 9 + 1
+            assert rig.batcher.load == 0
+        async with Rig(StubEstimator(), max_batch_rois=8, max_wait_ms=50) as rig:
+            a = rig.batcher.submit(rois(2, "a"), None, rig.batcher.reserve(6), crops_per_roi=3)
+            b = rig.batcher.submit(rois(3, "b", start=2), None, rig.batcher.reserve(3))
+            await asyncio.gather(*a, *b)
+            assert rig.stub.batches == [4, 1]  # 3 + 3 + 1 + 1 = 8 crops, then the last 1-crop RoI
+    asyncio.run(main())
+
+
 def test_full_queue_rejects_at_once_then_everything_admitted_succeeds():
     async def main() -> None:
         stub = StubEstimator()
@@ -171,7 +207,7 @@ def test_a_caller_cancelled_at_its_deadline_has_its_rois_expired_and_one_cancell
                 await asyncio.sleep(0.005)
             for tag, deadline_in, block_s in (("at-deadline", 0.1, 0.15), ("early", 5.0, 0.0)):
                 call = asyncio.ensure_future(service._run_rois(rois(2, tag), time.monotonic() + deadline_in,
-                                                               rig.batcher.reserve(2)))
+                                                               rig.batcher.reserve(2), 1))
                 while rig.batcher.queued < 2:
                     await asyncio.sleep(0.001)
                 time.sleep(block_s)  # the loop is blocked past the deadline: the cancel wakes the call first

@@ -56,3 +56,19 @@ def test_concurrent_requests_are_batched_and_equal_one_by_one(server, checkpoint
             np.testing.assert_allclose(p["quaternion"], e.quaternion, atol=1e-4)
             np.testing.assert_allclose(p["t"], e.t, rtol=1e-5, atol=1e-3)  # mm; fp32 network, fp64 decoding
             np.testing.assert_allclose(p["confidence"], e.confidence, atol=1e-5)
+
+
+def test_a_detection_at_several_views_counts_its_crops_in_the_batch(server):
+    """The shared server batches at most 16 crops: four detections at 9 views are 36 crops, so each
+    goes alone (9 + 9 > 16); at 3 views, five of them fit in one pass."""
+    engine = server.app.engine
+    image, _ = request(0)
+    dets = [{"obj_id": 1, "bbox": [20.0 + 60 * k, 40.0, 50.0, 50.0]} for k in range(4)]
+    with HttpPoseClient(server.http_url) as http:
+        batches0 = engine.batches_processed
+        answer = http.estimate(image, images.CAMERA, dets, views=9)
+        assert len(answer["poses"]) + len(answer["rejected"]) == 4
+        assert engine.batches_processed - batches0 == 4
+        batches0 = engine.batches_processed
+        http.estimate(image, images.CAMERA, dets + dets[:1], views=3)
+        assert engine.batches_processed - batches0 == 1

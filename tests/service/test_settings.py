@@ -59,6 +59,7 @@ def test_every_bad_variable_is_named_in_one_error(monkeypatch):
     ({"checkpoint": "/nonexistent/ckpt"}, "PVIT6D_CHECKPOINT: no checkpoint at /nonexistent/ckpt"),
     ({"http_port": 7000, "grpc_port": 7000}, "both 7000"),
     ({"max_detections": 300, "max_queue_rois": 100}, "could never be admitted"),
+    ({"max_detections": 30, "views": 9, "max_queue_rois": 256}, "is 270 crops, over PVIT6D_MAX_QUEUE_ROIS"),
     ({"max_batch_rois": 0}, "PVIT6D_MAX_BATCH_ROIS"),
     ({"min_confidence": 1.5}, "PVIT6D_MIN_CONFIDENCE"),
     ({"warmup_batch_sizes": "1,0"}, "PVIT6D_WARMUP_BATCH_SIZES"),
@@ -109,6 +110,9 @@ def test_views_reach_the_estimator_and_bad_counts_are_refused(monkeypatch):
 
     assert load_settings().views == 1
     monkeypatch.setenv("PVIT6D_VIEWS", "5")
+    with pytest.raises(SettingsError, match="raise PVIT6D_MAX_QUEUE_ROIS to 500 or lower PVIT6D_MAX_DETECTIONS to 51"):
+        load_settings()  # 100 detections at 5 views are 500 crops, over the default queue of 256
+    monkeypatch.setenv("PVIT6D_MAX_QUEUE_ROIS", "500")
     assert estimator_loader(load_settings())().views.count == 5
     monkeypatch.setenv("PVIT6D_VIEWS", "4")
     with pytest.raises(SettingsError, match="PVIT6D_VIEWS: must be one of 1, 3, 5, 9"):
