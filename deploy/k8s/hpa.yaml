@@ -1,8 +1,9 @@
-# Scales on the service's own saturation signal: pvit6d_queue_rois, the crops (RoIs x views; one per
-# RoI at the default PVIT6D_VIEWS 1) admitted and not yet on the device, averaged over the pods. It reaches the HPA as a custom metric through the
-# Prometheus adapter (prometheus-adapter/values.yaml holds the rule). Target: 16 RoIs per pod =
-# half of PVIT6D_MAX_BATCH_ROIS (32) waiting behind the batch on the device, i.e. the device never
-# idles, far below PVIT6D_MAX_QUEUE_ROIS (256) where requests are refused with 503.
+# Scales on the service's own saturation signal: pvit6d_queue_rois, the crops (RoIs x views; one
+# per RoI at the default PVIT6D_VIEWS 1) admitted and not yet on the device, averaged over the pods.
+# It reaches the HPA as a custom metric through the Prometheus adapter (prometheus-adapter/values.yaml
+# holds the rule). Target: 16 crops per pod = half of PVIT6D_MAX_BATCH_ROIS (32) waiting behind the
+# batch on the device, i.e. the device never idles, far below PVIT6D_MAX_QUEUE_ROIS (256) where
+# requests are refused with 503.
 apiVersion: autoscaling/v2
 kind: HorizontalPodAutoscaler
 metadata:
