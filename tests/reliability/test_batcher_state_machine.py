@@ -1,8 +1,9 @@
 """A hypothesis state machine on the RoI batcher (the real Batcher and Engine over the stub estimator):
-random interleavings of requests of 1-6 RoIs at 1, 3 or 9 crops each (test-time views), deadlines, client cancellations, a gated or open device
-worker, batches that raise, and time passing. Whatever happens, no RoI is lost (every future ends),
-none is duplicated (no RoI reaches the model twice) and none is misrouted (every answer is the pose of
-its own RoI); no batch holds more crops than the bound unless it is a single RoI; the queue ends empty."""
+random interleavings of requests of 1-6 RoIs at 1, 3 or 9 crops each (test-time views), deadlines,
+client cancellations, a gated or open device worker, batches that raise, and time passing. Whatever
+happens, no RoI is lost (every future ends), none is duplicated (no RoI reaches the model twice) and
+none is misrouted (every answer is the pose of its own RoI); no batch holds more crops than the bound
+unless it is a single RoI; the queue ends empty."""
 
 from __future__ import annotations
 
