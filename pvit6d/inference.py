@@ -23,6 +23,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from pvit6d.calibration import CalibrationSet
 from pvit6d.device import resolve_device, resolve_dtype
 from pvit6d.geometry.allocentric import allocentric_to_egocentric, egocentric_to_allocentric
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT, BoxFit, fit_translation_to_box
@@ -175,7 +176,16 @@ class PoseEstimator:
                 "objects_without_hull": [o.obj_id for o in self.objects if o.hull_points is None],
             },
             "views": asdict(self.views),
+            "calibration": None if self.calibration is None else {
+                "precisions": list(self.calibration.precisions),
+                "default_precision": self.calibration.default_precision,
+            },
         }
+
+    @property
+    def calibration(self) -> CalibrationSet | None:
+        """The checkpoint's per-object confidence thresholds (pvit6d/calibration.py), if it carries them."""
+        return self.checkpoint.calibration
 
     # -- prepare -----------------------------------------------------------------------------
     def prepare(

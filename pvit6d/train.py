@@ -92,10 +92,11 @@ def _is_val_image(split: int, scene: int, im: int, fraction: float, seed: int) -
     return np.random.default_rng([seed, 7919, split, scene, im]).random() < fraction
 
 
-def build_datasets(cfg: TrainConfig, registry: ObjectRegistry, input_size: int) -> tuple[RoiDataset, RoiDataset]:
+def build_datasets(cfg: TrainConfig, registry: ObjectRegistry, pre: Preprocessing) -> tuple[RoiDataset, RoiDataset]:
     sample = SampleConfig(
-        input_size=input_size, z_mode=cfg.z_mode, allocentric=cfg.allocentric, min_visib_fract=cfg.min_visib_fract,
-        fp_wrong_class=cfg.fp_wrong_class, fp_background=cfg.fp_background, aug=cfg.augment,
+        input_size=pre.input_size, z_mode=cfg.z_mode, allocentric=cfg.allocentric, min_visib_fract=cfg.min_visib_fract,
+        fp_wrong_class=cfg.fp_wrong_class, fp_background=cfg.fp_background, aug=cfg.augment, mean=pre.mean,
+        std=pre.std,
     )
     if not cfg.train_dirs:
         raise ValueError("training config needs train_dirs (BOP split folders)")
@@ -117,16 +118,36 @@ def build_datasets(cfg: TrainConfig, registry: ObjectRegistry, input_size: int) 
     return train, val
 
 
-def param_groups(model: torch.nn.Module, weight_decay: float) -> list[dict[str, Any]]:
-    """No weight decay on biases, norms, embeddings, tokens and relative positions."""
-    decay, no_decay = [], []
+STEM_PREFIX = "backbone.patch_embed.cnn."  # a hybrid variant's pretrained CNN stem
+
+
+def param_groups(model: torch.nn.Module, weight_decay: float, lr: float, stem_lr_scale: float = 1.0
+                 ) -> list[dict[str, Any]]:
+    """No weight decay on biases, norms, embeddings, tokens and relative positions; a pretrained CNN stem's
+    parameters at lr * stem_lr_scale (frozen ones, without requires_grad, are left out)."""
+    groups: dict[tuple[bool, bool], list[torch.nn.Parameter]] = {}
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         skip = (p.ndim <= 1 or name.startswith(("rot_embed.", "trans_embed.")) or name == "scit"
                 or name.endswith(("rel_pos_h", "rel_pos_w")))
-        (no_decay if skip else decay).append(p)
-    return [{"params": decay, "weight_decay": weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+        groups.setdefault((name.startswith(STEM_PREFIX), skip), []).append(p)
+    return [{"params": params, "weight_decay": 0.0 if skip else weight_decay, "lr": lr * (stem_lr_scale if stem else 1)}
+            for (stem, skip), params in sorted(groups.items())]
+
+
+def prepare_stem(model: PViT6D, cfg: TrainConfig, new_run: bool) -> None:
+    """A hybrid variant's CNN stem: ImageNet weights for a new run (all or nothing), frozen at stem_lr_scale 0."""
+    from pvit6d.models.cnn_stem import CnnPatchEmbed, load_pretrained_stem
+
+    embed = model.backbone.patch_embed
+    if not isinstance(embed, CnnPatchEmbed):
+        return
+    if cfg.stem_lr_scale < 0:
+        raise ValueError(f"stem_lr_scale must be >= 0, got {cfg.stem_lr_scale}")
+    if new_run and cfg.pretrained_stem and not cfg.init_checkpoint:
+        load_pretrained_stem(embed.cnn)
+    embed.freeze(cfg.stem_lr_scale == 0)
 
 
 def lr_factor(step: int, warmup_steps: int, total_steps: int) -> float:
@@ -278,6 +299,14 @@ def _rank_digests(model: torch.nn.Module, world: int) -> list[str]:
     return digests
 
 
+def _past_budget(started: float, minutes: float, world: int) -> bool:
+    """Whether the time budget is spent; under DDP the ranks decide together (any rank past it stops all)."""
+    over = torch.tensor(float(time.monotonic() - started >= 60 * minutes))
+    if world > 1:
+        dist.all_reduce(over, op=dist.ReduceOp.MAX)
+    return bool(over)
+
+
 def _log(out_dir: Path, record: dict[str, Any]) -> None:
     with open(out_dir / "log.jsonl", "a") as f:
         f.write(json.dumps(record) + "\n")
@@ -311,14 +340,16 @@ def train(cfg: TrainConfig) -> Path:
             load_init_checkpoint(model, cfg.init_checkpoint, objects_meta)
         elif cfg.init_weights:
             load_init_weights(model, cfg.init_weights)
-    train_set, val_set = build_datasets(cfg, registry, mcfg.input_size)
+    prepare_stem(model, cfg, new_run=latest is None)
+    pre = Preprocessing.for_model(mcfg)
+    train_set, val_set = build_datasets(cfg, registry, pre)
     loss_fn = PoseLoss(registry, cfg.loss).to(device)
     dtype = resolve_dtype(device, cfg.precision)
     local_batch = max(1, cfg.batch_size // world)
     steps_per_epoch = max(1, len(epoch_indices(len(train_set), 0, cfg, 0, world)) // local_batch)
     total_steps = steps_per_epoch * cfg.epochs
     warmup_steps = max(1, int(cfg.warmup_epochs * steps_per_epoch))
-    optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay), lr=cfg.lr)
+    optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay, cfg.lr, cfg.stem_lr_scale), lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, total_steps))
 
     state = {"epoch": 0, "step": 0, "best_metric": -1.0, "best_epoch": -1, "bad_epochs": 0, "history": []}
@@ -336,7 +367,7 @@ def train(cfg: TrainConfig) -> Path:
     net = DistributedDataParallel(model) if world > 1 else model
     val_idx = list(range(rank, len(val_set), world))
     val_loader = DataLoader(Subset(val_set, val_idx), batch_size=local_batch, num_workers=cfg.workers)
-    pre = Preprocessing(input_size=mcfg.input_size)
+    started = time.monotonic()
 
     model.train()
     stop = False
@@ -366,6 +397,11 @@ def train(cfg: TrainConfig) -> Path:
                 _log(out_dir, {"step": state["step"], "epoch": epoch, "lr": optimizer.param_groups[0]["lr"],
                                "grad_norm": float(grad_norm), **parts})
             if cfg.max_steps and state["step"] >= cfg.max_steps:
+                stop = True
+                break
+            if cfg.max_minutes and _past_budget(started, cfg.max_minutes, world):
+                if rank == 0:
+                    print(f"time budget of {cfg.max_minutes} minutes reached at step {state['step']}", file=sys.stderr)
                 stop = True
                 break
         train_parts = {f"train_{k}": v / max(n, 1) for k, v in sums.items()}

@@ -46,6 +46,10 @@ class TrainConfig:
     abs_pos: bool = False  # learned absolute position embedding of the patch tokens (from scratch)
     init_weights: str = ""  # optional local MViTv2 ImageNet checkpoint (timm or facebookresearch layout)
     init_checkpoint: str = ""  # optional PViT-6D checkpoint folder to fine-tune from (same network, same objects)
+    # Hybrid variants (a pretrained CNN stem, e.g. "lite0"): a new run starts the stem from the ImageNet weights
+    # of its package (the train extra); its lr is lr * stem_lr_scale, and 0 freezes it (no gradients at all).
+    pretrained_stem: bool = True
+    stem_lr_scale: float = 0.0
     # optimisation (the paper's recipe)
     epochs: int = 150
     epoch_size: int = 0  # samples per epoch (0: every instance once)
@@ -60,6 +64,9 @@ class TrainConfig:
     patience: int = 15  # early stopping on the validation ADD(-S) recall
     precision: str = "auto"  # bf16 autocast where supported
     max_steps: int = 0  # stop after this many optimiser steps in total (0: no limit; for tests)
+    # Stop once this many minutes of training (this process, since its start or resume) have passed: the epoch
+    # in progress ends there, is validated and saved like a whole one (0: no limit). For same-budget comparisons.
+    max_minutes: float = 0.0
     # samples
     min_visib_fract: float = 0.1
     fp_wrong_class: float = 0.1

@@ -28,8 +28,8 @@ from pvit6d.data.bop import BopScene, load_scene, scene_ids
 from pvit6d.geometry.allocentric import egocentric_to_allocentric
 from pvit6d.geometry.roi import crop_affine, crop_image, roi_from_bbox, sizp_focal
 from pvit6d.geometry.translation import encode_translation
-from pvit6d.models.checkpoint import IMAGENET_MEAN, IMAGENET_STD
 from pvit6d.objects import ObjectRegistry
+from pvit6d.pixel_norm import IMAGENET_MEAN, IMAGENET_STD
 
 BACKGROUND = -1  # target class of a background (object removed) sample
 
@@ -46,6 +46,8 @@ class SampleConfig:
     fp_background: float = 0.05  # probability of a background (no object) false positive
     augment: bool = True
     aug: AugmentConfig = field(default_factory=AugmentConfig)
+    mean: tuple[float, float, float] = IMAGENET_MEAN  # input normalisation (RGB, on [0, 1] pixels): the model's
+    std: tuple[float, float, float] = IMAGENET_STD
 
 
 @dataclass(frozen=True)
@@ -105,8 +107,8 @@ class RoiDataset(Dataset):
         if not instances:
             raise ValueError(f"no usable object instances in {list(map(str, split_dirs))} for objects {objects.ids}")
         self.instances = instances
-        self._mean = np.array(IMAGENET_MEAN, np.float32) * 255
-        self._std = np.array(IMAGENET_STD, np.float32) * 255
+        self._mean = np.array(config.mean, np.float32) * 255
+        self._std = np.array(config.std, np.float32) * 255
 
     def __len__(self) -> int:
         return len(self.instances)

@@ -1,9 +1,12 @@
 """Checkpoints: the contract between training and serving.
 
-A checkpoint is a folder with two files:
+A checkpoint is a folder with two files, and a third once calibrated:
   model.safetensors  the weights (safetensors: plain tensors, nothing executable)
   model.json         the sidecar: model config, preprocessing, per-object metadata (id, name,
-                     diameter, extent, box, symmetries), the weights' SHA-256, optional training info.
+                     diameter, extent, box, symmetries), the weights' SHA-256, optional training info,
+                     and the calibration file's SHA-256 when there is one.
+  calibration.json   optional: per-object confidence thresholds (pvit6d/calibration.py), written by
+                     `pvit6d calibrate --save`; loading refuses it when its checksum does not match.
 Loading reads JSON and safetensors only (never unpickles) and refuses weights whose checksum does not
 match the sidecar. Both files are written to temporary names and renamed, so a crash never leaves a
 half-written checkpoint behind under the final name.
@@ -21,14 +24,14 @@ from typing import Any
 
 from safetensors.torch import load_file, save_file
 
+from pvit6d.calibration import CALIBRATION_FILE, CalibrationError, CalibrationSet
 from pvit6d.models.pvit6d import PViT6D, PViT6DConfig
+from pvit6d.pixel_norm import IMAGENET_MEAN, IMAGENET_STD
 
 FORMAT = "pvit6d.checkpoint"
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "model.safetensors"
 SIDECAR_FILE = "model.json"
-IMAGENET_MEAN = (0.485, 0.456, 0.406)
-IMAGENET_STD = (0.229, 0.224, 0.225)
 
 
 class CheckpointError(ValueError):
@@ -43,6 +46,18 @@ class Preprocessing:
     roi_scale: float = 1.2
     mean: tuple[float, float, float] = IMAGENET_MEAN  # RGB, on [0, 1] pixel values
     std: tuple[float, float, float] = IMAGENET_STD
+
+    @classmethod
+    def for_model(cls, config: PViT6DConfig) -> Preprocessing:
+        """The preprocessing a network expects: its input size, and its pretrained stem's normalisation if any."""
+        from pvit6d.models.cnn_stem import get_stem_spec
+        from pvit6d.models.mvitv2 import VARIANTS
+
+        stem = VARIANTS[config.variant].stem
+        if stem == "conv":
+            return cls(input_size=config.input_size)
+        spec = get_stem_spec(stem)
+        return cls(input_size=config.input_size, mean=spec.mean, std=spec.std)
 
     @classmethod
     def from_dict(cls, values: dict[str, Any]) -> Preprocessing:
@@ -65,6 +80,7 @@ class Checkpoint:
     objects: list[dict[str, Any]]  # per class index: {"id", "name", "diameter", "extent", "box_min", ...}
     sidecar: dict[str, Any]
     path: Path
+    calibration: CalibrationSet | None = None
 
     @property
     def config(self) -> PViT6DConfig:
@@ -101,7 +117,7 @@ def save_checkpoint(
     cfg = model.config
     if len(objects) != cfg.num_objects:
         raise CheckpointError(f"{len(objects)} objects given for a model of {cfg.num_objects} classes")
-    pre = preprocessing or Preprocessing(input_size=cfg.input_size)
+    pre = preprocessing or Preprocessing.for_model(cfg)
     if pre.input_size != cfg.input_size:
         raise CheckpointError(f"preprocessing input_size {pre.input_size} != model input_size {cfg.input_size}")
     state = {k: v.detach().to("cpu").contiguous() for k, v in model.state_dict().items()}
@@ -171,5 +187,37 @@ def load_checkpoint(path: str | Path) -> Checkpoint:
             f"weights in {weights} do not fit the model: missing {missing[:5]}, unexpected {unexpected[:5]}"
         )
     model.eval()
-    return Checkpoint(model=model, preprocessing=preprocessing, objects=objects, sidecar=sidecar, path=directory)
+    return Checkpoint(model=model, preprocessing=preprocessing, objects=objects, sidecar=sidecar, path=directory,
+                      calibration=read_calibration(directory, sidecar))
+
+
+def read_calibration(directory: Path, sidecar: dict[str, Any]) -> CalibrationSet | None:
+    """The checkpoint's calibration (None if it has none); CheckpointError if its file or checksum is off."""
+    entry = sidecar.get("calibration")
+    if entry is None:
+        return None
+    if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) or "sha256" not in entry:
+        raise CheckpointError(f"checkpoint sidecar in {directory}: malformed calibration entry {entry!r}")
+    path = directory / entry["file"]
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint calibration not found: {path} (named in {directory / SIDECAR_FILE})")
+    digest = sha256_file(path)
+    if digest != entry["sha256"]:
+        raise CheckpointError(
+            f"checksum mismatch for {path}: file has sha256 {digest}, sidecar says {entry['sha256']}"
+        )
+    try:
+        return CalibrationSet.from_json(json.loads(path.read_text()))
+    except (json.JSONDecodeError, CalibrationError) as exc:
+        raise CheckpointError(f"checkpoint calibration {path} is malformed: {exc}") from exc
+
+
+def save_calibration(directory: str | Path, calibration: CalibrationSet) -> Path:
+    """Write calibration.json into a checkpoint folder and record its SHA-256 in model.json (both atomically)."""
+    directory, sidecar = read_sidecar(directory)
+    path = directory / CALIBRATION_FILE
+    _atomic_write_text(path, json.dumps(calibration.to_json(), indent=1) + "\n")
+    sidecar["calibration"] = {"file": CALIBRATION_FILE, "sha256": sha256_file(path)}
+    _atomic_write_text(directory / SIDECAR_FILE, json.dumps(sidecar, indent=2) + "\n")
+    return path
 

@@ -26,6 +26,7 @@ from torch import Tensor, nn
 from torch.utils.checkpoint import checkpoint
 
 from .attention import PoolingAttention
+from .cnn_stem import CnnPatchEmbed, get_stem_spec
 from .scca import AttnSCCA, ConvSCCA, check_scca_variant
 
 
@@ -58,6 +59,9 @@ class MViTv2Config:
     drop_path: float = 0.0  # stochastic-depth rate of the last block (linear from 0)
     scca: str = "none"  # none | conv-q | attn-q | conv-qkv | attn-qkv (see scca.py)
     num_prefix_tokens: int = 0  # N; the SCIT is the last one when scca != "none"
+    # "conv": the strided conv patch embedding (MViTv2's); or a pretrained CNN stem of cnn_stem.STEMS, whose
+    # output stride must equal patch_stride (the hybrid variants; the patch_kernel/padding fields go unused)
+    stem: str = "conv"
 
     def __post_init__(self) -> None:
         for name in ("depths", "pool_kernel"):
@@ -83,6 +87,15 @@ class MViTv2Config:
                 f"scca={self.scca!r} needs the SCIT, the last prefix token: num_prefix_tokens must be "
                 f">= 1, got {self.num_prefix_tokens}"
             )
+        if self.stem != "conv":
+            try:
+                spec = get_stem_spec(self.stem)
+            except ValueError as err:
+                raise ConfigError(str(err)) from None
+            if spec.stride != self.patch_stride:
+                raise ConfigError(f"stem {self.stem!r} has stride {spec.stride}, but patch_stride={self.patch_stride}")
+            if self.in_chans != 3:
+                raise ConfigError(f"stem {self.stem!r} takes RGB images, but in_chans={self.in_chans}")
         if self.img_size % self.patch_stride:
             raise ConfigError(f"img_size={self.img_size} is not divisible by patch_stride={self.patch_stride}")
         sizes = self.stage_sizes
@@ -162,6 +175,10 @@ VARIANTS: dict[str, MViTv2Config] = {
     # CPU variants: see bench/model.py --train for their training throughput on this machine.
     "xs": MViTv2Config(depths=(1, 1, 3, 1), embed_dim=48, img_size=128),
     "xxs": MViTv2Config(depths=(1, 1, 2, 1), embed_dim=32, img_size=128),
+    # Hybrid: ImageNet-pretrained EfficientNet-Lite0 stages (stride 16) as the patch embedding, then two
+    # pooling-attention stages (8x8 then 4x4 patches at 128 px) carrying the prefix tokens and SCCA.
+    "lite0": MViTv2Config(depths=(3, 1), embed_dim=128, num_heads=2, img_size=128, stem="efficientnet_lite0",
+                          patch_stride=16, kv_stride=1),
 }
 
 
@@ -330,9 +347,12 @@ class MViTv2(nn.Module):
         self.num_prefix_tokens = cfg.num_prefix_tokens
         self.embed_dim = cfg.embed_dim
         self.num_features = cfg.num_features
-        self.patch_embed = PatchEmbed(
-            cfg.in_chans, cfg.embed_dim, cfg.patch_kernel, cfg.patch_stride, cfg.patch_padding
-        )
+        if cfg.stem == "conv":
+            self.patch_embed: nn.Module = PatchEmbed(
+                cfg.in_chans, cfg.embed_dim, cfg.patch_kernel, cfg.patch_stride, cfg.patch_padding
+            )
+        else:
+            self.patch_embed = CnnPatchEmbed(cfg.stem, cfg.embed_dim)
         self.feat_size = (cfg.img_size // cfg.patch_stride,) * 2  # patch map entering stage 0
         # Patch tokens only: prefix tokens carry their own (learned) embeddings.
         num_patches = self.feat_size[0] * self.feat_size[1]

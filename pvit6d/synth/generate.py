@@ -33,8 +33,9 @@ from pvit6d.synth.camera_setup import load_camera_json
 from pvit6d.synth.degradations import composite, degrade
 from pvit6d.synth.distractors import DistractorShape, build_distractor_pool
 from pvit6d.synth.mesh_loading import ObjectModel, load_models
-from pvit6d.synth.options import SynthOptions, make_options, options_to_json
+from pvit6d.synth.options import STYLES, SynthOptions, make_options, options_to_json
 from pvit6d.synth.scene_sampling import sample_scene
+from pvit6d.synth.shifted_style import photo_background, sensor_degrade
 
 SPLITS = ("train", "val", "test")
 DISTRACTOR_POOL_SIZE = 16
@@ -75,8 +76,14 @@ class _Worker:
             opts,
         )
         rendered = self.renderer.render(spec)
-        background = random_background(np.random.default_rng(background_seq), opts.camera.height, opts.camera.width)
-        image = degrade(composite(rendered.rgba, background), np.random.default_rng(degrade_seq), opts)
+        shifted = opts.style == "shifted"
+        make_background = photo_background if shifted else random_background
+        background = make_background(np.random.default_rng(background_seq), opts.camera.height, opts.camera.width)
+        image = composite(rendered.rgba, background)
+        if shifted and opts.degrade:
+            image = sensor_degrade(image, np.random.default_rng(degrade_seq))
+        elif not shifted:
+            image = degrade(image, np.random.default_rng(degrade_seq), opts)  # nothing where opts.degrade is off
         path = bop_writer.rgb_path(self.out_dir, self.split, scene_id, im_id, opts.image_format)
         path.parent.mkdir(parents=True, exist_ok=True)
         params = [cv2.IMWRITE_JPEG_QUALITY, opts.jpeg_quality] if opts.image_format == "jpg" else []
@@ -227,6 +234,8 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> None:
         "--min-visib-fract", type=float, default=d.min_visib_fract, help="test targets: minimum visible fraction"
     )
     parser.add_argument("--no-degrade", action="store_true", help="no blur, noise, JPEG or colour shifts")
+    parser.add_argument("--style", choices=STYLES, default=d.style,
+                   help="default (training) or shifted (photo backgrounds, spot lights, a sensor model; for tests)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR/<split>")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -252,6 +261,7 @@ def run_synth(args: argparse.Namespace) -> int:
         "write_masks": args.masks,
         "min_visib_fract": args.min_visib_fract,
         "degrade": not args.no_degrade,
+        "style": args.style,
         "overwrite": args.overwrite,
     }
     if args.camera is not None:

@@ -14,6 +14,9 @@ from typing import Any
 from pvit6d.synth.camera_setup import LMO_CAMERA, CameraIntrinsics
 
 IMAGE_FORMATS = ("jpg", "png")
+# "default": procedural backgrounds, directional and point lights, Gaussian noise, blur and JPEG (training).
+# "shifted": photographs, spot lights, a sensor model (pvit6d/synth/shifted_style.py): a style to test on only.
+STYLES = ("default", "shifted")
 
 
 class InvalidSynthOptionError(ValueError):
@@ -64,6 +67,8 @@ class SynthOptions:
     jpeg_artifact_quality: tuple[int, int] = (30, 90)
     colour_shift: float = 1.0  # strength of gains / gamma / saturation / hue changes (0 = none)
 
+    style: str = "default"  # one of STYLES
+
     # Output.
     images_per_scene: int = 1000
     image_format: str = "jpg"
@@ -102,6 +107,8 @@ class SynthOptions:
             )
         if self.images_per_scene < 1:
             raise InvalidSynthOptionError(f"images_per_scene must be at least 1, got {self.images_per_scene}")
+        if self.style not in STYLES:
+            raise InvalidSynthOptionError(f"style must be one of {STYLES}, got {self.style!r}")
         if self.image_format not in IMAGE_FORMATS:
             raise InvalidSynthOptionError(f"image_format must be one of {IMAGE_FORMATS}, got {self.image_format!r}")
         if self.motion_blur_px[0] < 1:

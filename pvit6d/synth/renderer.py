@@ -44,6 +44,7 @@ from pvit6d.synth.scene_sampling import Light, SceneSpec
 
 Z_NEAR_MM = 10.0
 Z_FAR_MM = 30_000.0
+SPOT_INNER_CONE, SPOT_OUTER_CONE = 0.25, 0.6  # radians: a soft-edged cone (the shifted style's spot lights)
 
 MAX_INSTANCES_PER_IMAGE = 254  # object k is drawn with alpha k + 1; 255 marks distractors
 DISTRACTOR_ALPHA = 255
@@ -227,6 +228,14 @@ class SceneRenderer:
                 pose = np.eye(4)
                 pose[:3, :3] = _frame_with_z(-np.asarray(light.vector))
                 light_object = pyrender.DirectionalLight(color=light.colour, intensity=light.intensity)
+                node = self._scene.add(light_object, pose=pose)
+            elif light.kind == "spot":
+                # A pyrender spot light also shines along its node's -z axis, from the node's origin.
+                pose = np.eye(4)
+                pose[:3, :3] = _frame_with_z(-np.asarray(light.direction))
+                pose[:3, 3] = light.vector
+                light_object = pyrender.SpotLight(color=light.colour, intensity=light.intensity,
+                                                  innerConeAngle=SPOT_INNER_CONE, outerConeAngle=SPOT_OUTER_CONE)
                 node = self._scene.add(light_object, pose=pose)
             else:
                 pose = np.eye(4)

@@ -21,6 +21,7 @@ import numpy as np
 
 from pvit6d.synth.camera_setup import CameraIntrinsics, jitter_camera
 from pvit6d.synth.options import SynthOptions
+from pvit6d.synth.shifted_style import spot_light_poses
 
 MIN_CLEARANCE_MM = 20.0  # nearest surface of a bounding sphere in front of the camera
 PLACEMENT_TRIES = 30
@@ -55,12 +56,13 @@ class DistractorPlacement:
 
 @dataclass(frozen=True)
 class Light:
-    """A light in the camera frame: 'directional' (travel direction) or 'point' (position, mm)."""
+    """A light in the camera frame: 'directional' (travel direction), 'point' or 'spot' (position, mm)."""
 
     kind: str
     vector: np.ndarray  # direction of travel (unit) or position (mm)
     colour: np.ndarray  # (3,) in [0, 1]
-    intensity: float  # pyrender units (point lights already scaled by distance^2 in mm^2)
+    intensity: float  # pyrender units (point and spot lights already scaled by distance^2 in mm^2)
+    direction: np.ndarray | None = None  # a spot light's axis (unit, direction of travel)
 
 
 @dataclass(frozen=True)
@@ -162,7 +164,21 @@ def _sample_object_pose(
     return R, t
 
 
+def _sample_spot_lights(rng: np.random.Generator, options: SynthOptions, scene_depth: float) -> tuple[Light, ...]:
+    """The shifted style's lights: one or two strongly coloured spot lights aimed at the scene."""
+    count = int(rng.integers(1, 3))
+    lights = []
+    for position, direction in spot_light_poses(rng, scene_depth, count):
+        colour = np.clip(rng.uniform(0.4, 1.0, 3), 0.05, None)
+        reach2 = float(np.sum((position - np.array([0.0, 0.0, scene_depth])) ** 2))
+        intensity = 2.0 * rng.uniform(*options.light_intensity) / math.sqrt(count)
+        lights.append(Light("spot", position, colour / colour.max(), intensity * reach2, direction))
+    return tuple(lights)
+
+
 def _sample_lights(rng: np.random.Generator, options: SynthOptions, scene_depth: float) -> tuple[Light, ...]:
+    if options.style == "shifted":
+        return _sample_spot_lights(rng, options, scene_depth)
     count = int(rng.integers(options.lights_per_image[0], options.lights_per_image[1] + 1))
     lights = []
     for _ in range(count):
@@ -245,7 +261,8 @@ def sample_scene(
     distractors = _sample_distractors(rng, camera, distractor_radii, options, placed)
     depth = float(np.mean([t[2] for t, _ in placed])) if placed else float(np.mean(options.distance_mm))
     lights = _sample_lights(rng, options, depth)
-    ambient = rng.uniform(*options.ambient) * np.clip(1.0 + rng.uniform(-0.1, 0.1, 3), 0.0, None)
+    tint = 0.35 if options.style == "shifted" else 0.1  # the shifted style's ambient is coloured
+    ambient = rng.uniform(*options.ambient) * np.clip(1.0 + rng.uniform(-tint, tint, 3), 0.0, None)
     return SceneSpec(camera, tuple(objects), distractors, lights, ambient)
 
 
