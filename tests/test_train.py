@@ -193,18 +193,33 @@ def test_two_process_torchrun_ranks_agree(mini_dataset, tmp_path):
     assert read_pointer(out, LATEST) is not None
 
 
-def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before():
-    configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
-    numbered = sorted((int(p.stem.removeprefix("default_stage")), p) for p in configs.glob("default_stage*.toml"))
+def _stage_chain(folder: Path) -> list[dict]:
+    """default.toml and default_stage2..N.toml of a config folder, loaded, in order."""
+    numbered = sorted((int(p.stem.removeprefix("default_stage")), p) for p in folder.glob("default_stage*.toml"))
     assert [n for n, _ in numbered] == list(range(2, len(numbered) + 2)), "stage configs must be numbered 2..N"
-    stages = [dataclasses.asdict(load_config(path, []))
-              for path in [configs / "default.toml"] + [p for _, p in numbered]]
-    assert len(stages) >= 8
-    assert stages[0]["variant"] == "xs" and stages[0]["abs_pos"] is True
+    return [dataclasses.asdict(load_config(path, [])) for path in [folder / "default.toml"] + [p for _, p in numbered]]
+
+
+def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
     for before, after in itertools.pairwise(stages):
         differing = {k for k in before if before[k] != after[k]}
         continued = {"out_dir", "init_checkpoint", "data_epoch_offset"}  # every stage changes these
-        assert continued <= differing <= continued | {"epochs"}, differing
+        assert continued <= differing <= continued | {"epochs", "max_minutes"}, differing
         last = f"epoch-{before['epochs'] - 1:04d}"
         assert after["init_checkpoint"] == f"{before['out_dir']}/{last}"
         assert after["data_epoch_offset"] == before["data_epoch_offset"] + before["epochs"]
+
+
+def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before():
+    configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
+    scratch = _stage_chain(configs / "scratch")  # the previous default model's from-scratch chain
+    assert len(scratch) >= 8
+    assert scratch[0]["variant"] == "xs" and scratch[0]["abs_pos"] is True
+    _assert_each_stage_continues_the_one_before(scratch)
+    current = _stage_chain(configs)  # the bundled default model's chain
+    assert current[0]["variant"] == "lite0" and current[0]["pretrained_stem"] is True
+    _assert_each_stage_continues_the_one_before(current)
+    budget = dataclasses.asdict(load_config(configs / "scratch_budget.toml", []))
+    # the same-budget comparison: the scratch recipe for the default run's minutes, on the same data
+    assert budget["max_minutes"] == current[0]["max_minutes"] > 0
+    assert budget["train_dirs"] == current[0]["train_dirs"] and budget["variant"] == scratch[0]["variant"]
