@@ -73,11 +73,14 @@ def detection_dicts(detections: Iterable[Any]) -> list[dict[str, Any]]:
 
 
 def request_dict(camera: Any, detections: Iterable[Any], min_confidence: float | None = None,
-                 image_id: str | None = None, views: int | None = None, box_fit: bool | None = None) -> dict[str, Any]:
+                 image_id: str | None = None, views: int | None = None, box_fit: bool | None = None,
+                 min_precision: float | None = None) -> dict[str, Any]:
     """The REST request fields; None leaves a field out (the server's default)."""
     body: dict[str, Any] = {"camera": camera_dict(camera), "detections": detection_dicts(detections)}
     if min_confidence is not None:
         body["min_confidence"] = float(min_confidence)
+    if min_precision is not None:
+        body["min_precision"] = float(min_precision)
     if image_id is not None:
         body["image_id"] = image_id
     if views is not None:
@@ -108,11 +111,11 @@ class HttpPoseClient:
 
     def _post(self, path: str, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
               min_confidence: float | None, image_id: str | None, timeout_ms: float | None, encoding: str,
-              views: int | None, box_fit: bool | None) -> Any:
+              views: int | None, box_fit: bool | None, min_precision: float | None = None) -> Any:
         import base64
         import json
 
-        body = request_dict(camera, detections, min_confidence, image_id, views, box_fit)
+        body = request_dict(camera, detections, min_confidence, image_id, views, box_fit, min_precision)
         data = _image_bytes(image)
         headers = {"X-Request-Timeout-Ms": str(timeout_ms)} if timeout_ms is not None else {}
         if encoding == "multipart":
@@ -141,18 +144,22 @@ class HttpPoseClient:
     def estimate(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                  min_confidence: float | None = None, image_id: str | None = None,
                  timeout_ms: float | None = None, encoding: str = "multipart", *,
-                 views: int | None = None, box_fit: bool | None = None) -> dict[str, Any]:
-        """POST /v1/poses -> {"poses", "rejected", "timings_ms", "model", "min_confidence", "image_id"}.
-        views, box_fit: this request's crop views and box fit (None: the server's defaults)."""
+                 views: int | None = None, box_fit: bool | None = None,
+                 min_precision: float | None = None) -> dict[str, Any]:
+        """POST /v1/poses -> {"poses", "rejected", "timings_ms", "model", "min_confidence", "min_precision",
+        "image_id"}. views, box_fit: this request's crop views and box fit; min_precision: the model's
+        calibrated per-object thresholds of that precision (not with min_confidence); None: the server's
+        defaults."""
         return self._post("/v1/poses", image, camera, detections, min_confidence, image_id, timeout_ms,
-                          encoding, views, box_fit).json()
+                          encoding, views, box_fit, min_precision).json()
 
     def render(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                min_confidence: float | None = None, timeout_ms: float | None = None,
-               encoding: str = "multipart", *, views: int | None = None, box_fit: bool | None = None) -> bytes:
+               encoding: str = "multipart", *, views: int | None = None, box_fit: bool | None = None,
+               min_precision: float | None = None) -> bytes:
         """POST /v1/poses/render -> PNG bytes."""
         return self._post("/v1/poses/render", image, camera, detections, min_confidence, None, timeout_ms,
-                          encoding, views, box_fit).content
+                          encoding, views, box_fit, min_precision).content
 
     def objects(self) -> list[dict[str, Any]]:
         return self._check(self._http.get("/v1/objects")).json()["objects"]
@@ -173,14 +180,21 @@ def response_dict(msg: Any) -> dict[str, Any]:
         "image_id": msg.image_id or None,
         "poses": [{"detection": p.detection, "obj_id": p.obj_id, "detected_obj_id": p.detected_obj_id,
                    "confidence": p.confidence, "detected_confidence": p.detected_confidence, "R": list(p.R),
-                   "t": list(p.t), "t_m": list(p.t_m), "quaternion": list(p.quaternion)} for p in msg.poses],
+                   "t": list(p.t), "t_m": list(p.t_m), "quaternion": list(p.quaternion), "threshold": p.threshold,
+                   "calibrated_precision": _field(p, "calibrated_precision")} for p in msg.poses],
         "rejected": [{"detection": r.detection, "obj_id": r.obj_id, "detected_obj_id": r.detected_obj_id,
-                      "confidence": r.confidence if r.HasField("confidence") else None, "reason": r.reason}
-                     for r in msg.rejected],
+                      "confidence": _field(r, "confidence"), "reason": r.reason, "threshold": _field(r, "threshold"),
+                      "calibrated_precision": _field(r, "calibrated_precision")} for r in msg.rejected],
         "timings_ms": dict(msg.timings_ms),
         "model": {k: (getattr(msg.model, k) or None) for k in ("name", "variant", "precision", "weights_sha256")},
-        "min_confidence": msg.min_confidence,
+        "min_confidence": _field(msg, "min_confidence"),
+        "min_precision": _field(msg, "min_precision"),
     }
+
+
+def _field(msg: Any, name: str) -> Any:
+    """An optional field's value, None when unset."""
+    return getattr(msg, name) if msg.HasField(name) else None
 
 
 class GrpcPoseClient:
@@ -227,7 +241,7 @@ class GrpcPoseClient:
 
     def request(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                 min_confidence: float | None = None, image_id: str | None = None, *,
-                views: int | None = None, box_fit: bool | None = None) -> Any:
+                views: int | None = None, box_fit: bool | None = None, min_precision: float | None = None) -> Any:
         """Build an EstimatePosesRequest message (None leaves a field unset: the server's default)."""
         c = self.contract
         cam = camera_dict(camera)
@@ -240,6 +254,8 @@ class GrpcPoseClient:
         kwargs: dict[str, Any] = {}
         if min_confidence is not None:
             kwargs["min_confidence"] = float(min_confidence)
+        if min_precision is not None:
+            kwargs["min_precision"] = float(min_precision)
         if views is not None:
             kwargs["views"] = int(views)
         if box_fit is not None:
@@ -256,16 +272,18 @@ class GrpcPoseClient:
     def estimate(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                  min_confidence: float | None = None, image_id: str | None = None,
                  timeout_s: float | None = None, *, views: int | None = None,
-                 box_fit: bool | None = None) -> dict[str, Any]:
+                 box_fit: bool | None = None, min_precision: float | None = None) -> dict[str, Any]:
         """EstimatePoses -> the REST answer shape."""
-        req = self.request(image, camera, detections, min_confidence, image_id, views=views, box_fit=box_fit)
+        req = self.request(image, camera, detections, min_confidence, image_id, views=views, box_fit=box_fit,
+                           min_precision=min_precision)
         return response_dict(self._call(self._estimate, req, timeout_s))
 
     def render(self, image: bytes | str | Path, camera: Any, detections: Iterable[Any],
                min_confidence: float | None = None, timeout_s: float | None = None, *, views: int | None = None,
-               box_fit: bool | None = None) -> tuple[bytes, dict[str, Any]]:
+               box_fit: bool | None = None, min_precision: float | None = None) -> tuple[bytes, dict[str, Any]]:
         """RenderPoses -> (PNG bytes, answer)."""
-        req = self.request(image, camera, detections, min_confidence, views=views, box_fit=box_fit)
+        req = self.request(image, camera, detections, min_confidence, views=views, box_fit=box_fit,
+                           min_precision=min_precision)
         resp = self._call(self._render, req, timeout_s)
         return resp.png, response_dict(resp.result)
 

@@ -28,7 +28,10 @@ SERVE_FLAGS = {  # flag -> (settings field, type, help)
     "--max-batch-rois": ("max_batch_rois", int, "most crops per forward pass (V per RoI at V views; default 32)"),
     "--max-wait-ms": ("max_wait_ms", float, "batching wait of the oldest RoI (default 5)"),
     "--max-queue-rois": ("max_queue_rois", int, "queue bound in crops (detections x views; default 256)"),
-    "--min-confidence": ("min_confidence", float, "default confidence threshold (default 0)"),
+    "--min-confidence": ("min_confidence", str, "default threshold: a number in [0, 1], 'calibrated' (the "
+                         "model's per-object thresholds) or 'auto' (default: calibrated if the model has "
+                         "them, else 0)"),
+    "--min-precision": ("min_precision", float, "which stored calibration applies by default (default: the highest)"),
     "--box-fit": ("box_fit", str, "true | false: fit each translation to its detection box (default true)"),
     "--views": ("views", int, "1 | 3 | 5 | 9: test-time crop views per detection (default 1)"),
     "--log-level": ("log_level", str, "debug | info | warning | error"),
@@ -55,7 +58,12 @@ def add_predict_arguments(parser: argparse.ArgumentParser) -> None:
     where.add_argument("--url", default=None, help="REST base URL (default http://127.0.0.1:8000)")
     where.add_argument("--grpc", default=None, metavar="TARGET", help="gRPC HOST:PORT instead of REST")
     parser.add_argument("--render", default=None, metavar="OUT.png", help="also write the overlay picture")
-    parser.add_argument("--min-confidence", type=float, default=None, help="threshold for this request")
+    thresholds = parser.add_mutually_exclusive_group()
+    thresholds.add_argument("--min-confidence", type=float, default=None,
+                            help="one threshold for every object, for this request")
+    thresholds.add_argument("--min-precision", type=float, default=None,
+                            help="the model's calibrated per-object thresholds of this precision (one it carries, "
+                            "e.g. 0.9), for this request")
     parser.add_argument("--views", type=int, default=None, help="crop views per detection for this request "
                         "(1, 3, 5 or 9; default: the server's)")
     parser.add_argument("--box-fit", default=None, choices=("true", "false"),
@@ -91,7 +99,8 @@ def run_predict(args: argparse.Namespace) -> int:
         print(f"pvit6d predict: {exc}", file=sys.stderr)
         return 2
     token = args.token or os.environ.get("PVIT6D_API_TOKEN") or None
-    options = {"views": args.views, "box_fit": None if args.box_fit is None else args.box_fit == "true"}
+    options = {"views": args.views, "box_fit": None if args.box_fit is None else args.box_fit == "true",
+               "min_precision": args.min_precision}
     try:
         if args.grpc:
             ca = Path(args.grpc_ca).read_bytes() if args.grpc_ca else None

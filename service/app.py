@@ -34,6 +34,7 @@ from service.metrics import ServiceMetrics
 from service.pose_service import PoseService
 from service.rest import create_rest_app
 from service.settings import ServiceSettings
+from service.thresholds import ThresholdPolicy
 
 log = logging.getLogger("pvit6d.service")
 
@@ -110,8 +111,9 @@ class ServiceApp:
         def on_state(state: EngineState) -> None:  # engine thread -> loop
             loop.call_soon_threadsafe(self._on_engine_state, state)
 
-        self.engine = Engine(self._load, watchdog_s=s.watchdog_s, warmup_batch_sizes=s.warmup_batch_sizes,
-                             torch_threads=s.torch_threads, on_state_change=on_state)
+        self.engine = Engine(self._load_with_thresholds, watchdog_s=s.watchdog_s,
+                             warmup_batch_sizes=s.warmup_batch_sizes, torch_threads=s.torch_threads,
+                             on_state_change=on_state)
         self.batcher = Batcher(self.engine, self.metrics, max_batch_rois=s.max_batch_rois,
                                max_wait_ms=s.max_wait_ms, max_queue_rois=s.max_queue_rois,
                                retry_after_s=s.retry_after_s)
@@ -144,12 +146,24 @@ class ServiceApp:
                  " (TLS)" if s.http_tls else "", s.host, self.grpc_port,
                  " (mutual TLS)" if s.tls_client_ca else " (TLS)" if s.tls else "")
 
+    def _load_with_thresholds(self) -> Estimator:
+        """The engine's load (its thread): the estimator, and the thresholds its poses are judged by, resolved
+        from PVIT6D_MIN_CONFIDENCE / PVIT6D_MIN_PRECISION and the model's calibration; settings the model
+        cannot honour fail the load (ThresholdSettingsError: the service stays not ready, one log line)."""
+        est = self._load()
+        policy = ThresholdPolicy.resolve(self.settings.min_confidence, self.settings.min_precision,
+                                         getattr(est, "calibration", None))
+        assert self.service is not None
+        self.service.thresholds = policy
+        return est
+
     def _on_engine_state(self, state: EngineState) -> None:
         if self.service is None:
             return
         if state == EngineState.READY and self.engine is not None and self.engine.estimator is not None:
             est = self.engine.estimator
             self.metrics.set_model(est.model_info, est.objects.ids)
+            self.metrics.set_calibration(getattr(est, "calibration", None), est.objects.ids)
             # everything loaded so far (torch, the model, the servers) lives as long as the process: move it
             # out of the collector's reach, or each full collection scans it all and stalls the loop ~200 ms
             gc.collect()

@@ -29,7 +29,8 @@ class PoseRequest:
     """One image with its camera and detections.
 
     image: encoded PNG/JPEG bytes; cam_K (3, 3) float64 px; deadline: time.monotonic() seconds or
-    None; min_confidence, views (crops per detection) and box_fit: None means the server default;
+    None; min_confidence (a global threshold), min_precision (a stored calibration's per-object
+    thresholds; never both), views (crops per detection) and box_fit: None means the server default;
     image_id: echoed back.
     """
 
@@ -42,11 +43,16 @@ class PoseRequest:
     transport: str = "internal"
     views: int | None = None
     box_fit: bool | None = None
+    min_precision: float | None = None
 
 
 @dataclass(frozen=True)
 class AcceptedPose:
-    """A pose at or above the threshold; R (9,) row-major, t (3,) mm, quaternion (4,) w, x, y, z."""
+    """A pose at or above its threshold; R (9,) row-major, t (3,) mm, quaternion (4,) w, x, y, z.
+
+    threshold: the one applied (its object's calibrated one, or the global number); calibrated_precision:
+    the precision behind a calibrated threshold (None for a global number).
+    """
 
     detection: int
     obj_id: int
@@ -56,6 +62,8 @@ class AcceptedPose:
     R: tuple[float, ...]
     t: tuple[float, ...]
     quaternion: tuple[float, ...]
+    threshold: float | None = None
+    calibrated_precision: float | None = None
 
     @property
     def t_m(self) -> tuple[float, ...]:
@@ -65,10 +73,12 @@ class AcceptedPose:
 
 @dataclass(frozen=True)
 class RejectedDetection:
-    """A detection without an accepted pose: reason below_threshold, unknown_object or box_outside_image.
+    """A detection without an accepted pose: reason below_threshold, not_calibrated (its object has no
+    calibrated threshold), unknown_object or box_outside_image.
 
-    obj_id is the refined class for below_threshold, else the detected one; confidence is None when
-    no pose was computed.
+    obj_id is the refined class for below_threshold and not_calibrated, else the detected one; confidence
+    is None when no pose was computed; threshold (None for not_calibrated and when no pose was computed)
+    and calibrated_precision as in AcceptedPose.
     """
 
     detection: int
@@ -76,18 +86,25 @@ class RejectedDetection:
     detected_obj_id: int
     reason: str
     confidence: float | None = None
+    threshold: float | None = None
+    calibrated_precision: float | None = None
 
 
 @dataclass
 class PoseResult:
-    """The answer to one PoseRequest. timings_ms: one entry per STAGES name plus 'total'."""
+    """The answer to one PoseRequest. timings_ms: one entry per STAGES name plus 'total'.
+
+    min_confidence: the global threshold applied, or None when calibrated per-object thresholds applied,
+    at min_precision (None for a global threshold).
+    """
 
     poses: list[AcceptedPose]
     rejected: list[RejectedDetection]
     timings_ms: dict[str, float]
     model: dict[str, Any]
-    min_confidence: float
+    min_confidence: float | None
     image_id: str | None = None
+    min_precision: float | None = None
     image: np.ndarray | None = field(default=None, repr=False)  # decoded (H, W, 3) RGB, when asked for
     cam_K: np.ndarray | None = field(default=None, repr=False)
 
@@ -120,7 +137,7 @@ def camera_matrix(fx: Any = None, fy: Any = None, cx: Any = None, cy: Any = None
 def build_request(image: bytes, cam_K: np.ndarray, detections: Sequence[tuple[int, Sequence[float], float | None]],
                   *, max_detections: int, min_confidence: float | None = None, image_id: Any = None,
                   deadline: float | None = None, transport: str = "internal", views: int | None = None,
-                  box_fit: bool | None = None) -> PoseRequest:
+                  box_fit: bool | None = None, min_precision: float | None = None) -> PoseRequest:
     """Check the values of a request and build it. detections: (obj_id, bbox x, y, w, h px, score)."""
     if len(detections) > max_detections:
         raise invalid("too_many_detections",
@@ -141,9 +158,15 @@ def build_request(image: bytes, cam_K: np.ndarray, detections: Sequence[tuple[in
                                             f"got {cam_K.tolist()}")
     if min_confidence is not None and not (0.0 <= min_confidence <= 1.0):
         raise invalid("invalid_min_confidence", f"min_confidence must be in [0, 1], got {min_confidence!r}")
+    if min_precision is not None and not (0.0 < min_precision < 1.0):
+        raise invalid("invalid_min_precision", f"min_precision must be in (0, 1) (one of the model's calibrated "
+                                               f"precisions, GET /v1/model), got {min_precision!r}")
+    if min_confidence is not None and min_precision is not None:
+        raise invalid("conflicting_thresholds", "give min_confidence (one threshold for every object) or "
+                                                "min_precision (the calibrated per-object thresholds), not both")
     if views is not None and views not in VIEW_COUNTS:
         raise invalid("invalid_views", f"views must be one of {', '.join(map(str, VIEW_COUNTS))} (crops per "
                                        f"detection), got {views!r}")
     return PoseRequest(image=image, cam_K=cam_K, detections=tuple(dets), min_confidence=min_confidence,
                        image_id=None if image_id is None else str(image_id), deadline=deadline,
-                       transport=transport, views=views, box_fit=box_fit)
+                       transport=transport, views=views, box_fit=box_fit, min_precision=min_precision)

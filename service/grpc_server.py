@@ -93,7 +93,13 @@ def parse_request(contract: Contract, raw: bytes, settings: ServiceSettings, dea
                          min_confidence=msg.min_confidence if msg.HasField("min_confidence") else None,
                          image_id=msg.image_id or None, deadline=deadline, transport="grpc",
                          views=msg.views if msg.HasField("views") else None,
-                         box_fit=msg.box_fit if msg.HasField("box_fit") else None)
+                         box_fit=msg.box_fit if msg.HasField("box_fit") else None,
+                         min_precision=msg.min_precision if msg.HasField("min_precision") else None)
+
+
+def _optional(**fields: Any) -> dict[str, Any]:
+    """The fields that are not None (unset optional fields for the others)."""
+    return {k: v for k, v in fields.items() if v is not None}
 
 
 def result_message(contract: Contract, result: PoseResult) -> Any:
@@ -103,14 +109,16 @@ def result_message(contract: Contract, result: PoseResult) -> Any:
     msg = c.EstimatePosesResponse(
         poses=[c.Pose(detection=p.detection, obj_id=p.obj_id, detected_obj_id=p.detected_obj_id,
                       confidence=p.confidence, detected_confidence=p.detected_confidence, R=p.R, t=p.t,
-                      quaternion=p.quaternion, t_m=p.t_m) for p in result.poses],
+                      quaternion=p.quaternion, t_m=p.t_m, threshold=p.threshold,
+                      **_optional(calibrated_precision=p.calibrated_precision)) for p in result.poses],
         rejected=[c.RejectedDetection(detection=r.detection, obj_id=r.obj_id, detected_obj_id=r.detected_obj_id,
-                                      reason=r.reason, **({} if r.confidence is None else {"confidence": r.confidence}))
+                                      reason=r.reason, **_optional(confidence=r.confidence, threshold=r.threshold,
+                                                                   calibrated_precision=r.calibrated_precision))
                   for r in result.rejected],
         timings_ms=result.timings_ms,
         model=c.ModelSummary(**{k: str(model.get(k, "")) for k in ("name", "variant", "precision", "weights_sha256")}),
         image_id=result.image_id or "",
-        min_confidence=result.min_confidence,
+        **_optional(min_confidence=result.min_confidence, min_precision=result.min_precision),
     )
     return msg
 

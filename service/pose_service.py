@@ -26,6 +26,7 @@ from service.errors import ErrorKind, ServiceError, internal
 from service.image_decode import decode_image
 from service.metrics import ServiceMetrics
 from service.settings import ServiceSettings
+from service.thresholds import RequestThresholds, ThresholdPolicy
 
 log = logging.getLogger("pvit6d.service")
 
@@ -54,6 +55,7 @@ class PoseService:
         self._idle = asyncio.Event()
         self._idle.set()
         self._listeners: list[Callable[[], None]] = []
+        self.thresholds: ThresholdPolicy | None = None  # set by the model load (service/app.py), before ready
 
     # -- health -------------------------------------------------------------------------------
     @property
@@ -124,12 +126,14 @@ class PoseService:
             raise self.not_ready_reason()
         if req.deadline is not None and req.deadline <= time.monotonic():
             raise deadline_exceeded("the request's deadline had passed on arrival")
+        assert self.thresholds is not None  # resolved before the engine turned ready
+        thresholds = self.thresholds.for_request(req.min_confidence, req.min_precision)
         reservation = self.batcher.reserve(crops)
         self.inflight += 1
         self._idle.clear()
         self.metrics.inflight_requests.inc()
         try:
-            return await self._estimate(req, reservation, views, keep_image)
+            return await self._estimate(req, reservation, views, keep_image, thresholds)
         except (ServiceError, asyncio.CancelledError):
             raise
         except Exception:
@@ -142,7 +146,8 @@ class PoseService:
             if self.inflight == 0:
                 self._idle.set()
 
-    async def _estimate(self, req: PoseRequest, reservation: Any, views: int, keep_image: bool) -> PoseResult:
+    async def _estimate(self, req: PoseRequest, reservation: Any, views: int, keep_image: bool,
+                        thresholds: RequestThresholds) -> PoseResult:
         loop = asyncio.get_running_loop()
         t0 = time.monotonic()
         image = await self._with_deadline(loop.run_in_executor(self.pool, decode_image, req.image,
@@ -163,8 +168,7 @@ class PoseService:
         t4 = time.monotonic()
         first_batch = min((r.batch_started for r in results), default=t2)
         t3 = min(max(first_batch, t2), t4)
-        threshold = self.settings.min_confidence if req.min_confidence is None else req.min_confidence
-        poses, rejected = self._postprocess([r.estimate for r in results], rejections, threshold)
+        poses, rejected = self._postprocess([r.estimate for r in results], rejections, thresholds)
         t5 = time.monotonic()
         durations = dict(zip(STAGES, (t1 - t0, t2 - t1, t3 - t2, t4 - t3, t5 - t4), strict=True))
         for stage, seconds in durations.items():
@@ -172,7 +176,8 @@ class PoseService:
         timings = {k: round(v * 1000.0, 3) for k, v in durations.items()}
         timings["total"] = round((t5 - t0) * 1000.0, 3)
         return PoseResult(poses=poses, rejected=rejected, timings_ms=timings, model=self.model_summary,
-                          min_confidence=threshold, image_id=req.image_id,
+                          min_confidence=thresholds.min_confidence, min_precision=thresholds.min_precision,
+                          image_id=req.image_id,
                           image=image if keep_image else None, cam_K=np.asarray(req.cam_K, np.float64))
 
     @staticmethod
@@ -211,7 +216,8 @@ class PoseService:
         return [f.result() for f in futures]
 
     def _postprocess(self, estimates: list[PoseEstimate], rejections: list[Rejection],
-                     threshold: float) -> tuple[list[AcceptedPose], list[RejectedDetection]]:
+                     thresholds: RequestThresholds) -> tuple[list[AcceptedPose], list[RejectedDetection]]:
+        """Judge each pose by its threshold (that of its refined object); count the outcomes."""
         poses: list[AcceptedPose] = []
         rejected = [RejectedDetection(r.detection, r.obj_id, r.obj_id, r.reason) for r in rejections]
         for r in rejections:
@@ -224,18 +230,20 @@ class PoseService:
             conf = float(est.confidence)
             label = str(est.obj_id)
             self.metrics.pose_confidence.labels(label).observe(conf)
-            if conf >= threshold:
-                self.metrics.poses.labels(label, "accepted").inc()
+            threshold = thresholds.for_object(int(est.obj_id))
+            reason = threshold.judge(conf)
+            self.metrics.count_pose(label, reason or "accepted", threshold.precision)
+            if reason is None:
                 poses.append(AcceptedPose(
                     detection=int(est.detection), obj_id=int(est.obj_id), detected_obj_id=int(est.detected_obj_id),
                     confidence=conf, detected_confidence=float(est.detected_confidence),
                     R=tuple(float(v) for v in np.asarray(est.R, np.float64).reshape(9)),
                     t=tuple(float(v) for v in np.asarray(est.t, np.float64).reshape(3)),
-                    quaternion=tuple(float(v) for v in np.asarray(est.quaternion, np.float64).reshape(4))))
+                    quaternion=tuple(float(v) for v in np.asarray(est.quaternion, np.float64).reshape(4)),
+                    threshold=threshold.value, calibrated_precision=threshold.precision))
             else:
-                self.metrics.poses.labels(label, "below_threshold").inc()
                 rejected.append(RejectedDetection(int(est.detection), int(est.obj_id), int(est.detected_obj_id),
-                                                  "below_threshold", conf))
+                                                  reason, conf, threshold.value, threshold.precision))
         poses.sort(key=lambda p: p.detection)
         rejected.sort(key=lambda r: r.detection)
         return poses, rejected

@@ -196,7 +196,8 @@ async def parse_pose_request(request: Request, settings: ServiceSettings, deadli
     return build_request(image, K, [(d.obj_id, d.bbox, d.score) for d in body_model.detections],
                          max_detections=settings.max_detections, min_confidence=body_model.min_confidence,
                          image_id=body_model.image_id, deadline=deadline, transport="rest",
-                         views=body_model.views, box_fit=body_model.box_fit)
+                         views=body_model.views, box_fit=body_model.box_fit,
+                         min_precision=body_model.min_precision)
 
 
 def poses_body(result: PoseResult) -> dict[str, Any]:
@@ -205,12 +206,15 @@ def poses_body(result: PoseResult) -> dict[str, Any]:
         "image_id": result.image_id,
         "poses": [{"detection": p.detection, "obj_id": p.obj_id, "detected_obj_id": p.detected_obj_id,
                    "confidence": p.confidence, "detected_confidence": p.detected_confidence, "R": list(p.R),
-                   "t": list(p.t), "t_m": list(p.t_m), "quaternion": list(p.quaternion)} for p in result.poses],
+                   "t": list(p.t), "t_m": list(p.t_m), "quaternion": list(p.quaternion), "threshold": p.threshold,
+                   "calibrated_precision": p.calibrated_precision} for p in result.poses],
         "rejected": [{"detection": r.detection, "obj_id": r.obj_id, "detected_obj_id": r.detected_obj_id,
-                      "confidence": r.confidence, "reason": r.reason} for r in result.rejected],
+                      "confidence": r.confidence, "reason": r.reason, "threshold": r.threshold,
+                      "calibrated_precision": r.calibrated_precision} for r in result.rejected],
         "timings_ms": result.timings_ms,
         "model": result.model,
         "min_confidence": result.min_confidence,
+        "min_precision": result.min_precision,
     }
 
 
@@ -362,8 +366,11 @@ def create_rest_app(service: PoseService, settings: ServiceSettings, metrics: Se
     async def model(request: Request) -> JSONResponse:
         est = _require_model(request)
         info = dict(est.model_info)
+        default = service.thresholds.default if service.thresholds is not None else None
         info["serving"] = {"max_batch_rois": settings.max_batch_rois, "max_wait_ms": settings.max_wait_ms,
-                           "max_queue_rois": settings.max_queue_rois, "min_confidence": settings.min_confidence,
+                           "max_queue_rois": settings.max_queue_rois,
+                           "min_confidence": None if default is None else default.min_confidence,
+                           "min_precision": None if default is None else default.min_precision,
                            "max_detections": settings.max_detections, "max_body_bytes": settings.max_body_bytes,
                            "max_image_pixels": settings.max_image_pixels}
         return JSONResponse(info)

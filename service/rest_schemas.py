@@ -50,8 +50,12 @@ class PoseRequestIn(BaseModel):
     model_config = _STRICT
     camera: CameraIn
     detections: list[DetectionIn]
-    min_confidence: float | None = Field(None, description="threshold in [0, 1]; unset: the server default",
-                                         json_schema_extra={"minimum": 0, "maximum": 1})
+    min_confidence: float | None = Field(None, description="one threshold in [0, 1] for every object; unset: "
+                                         "the server default", json_schema_extra={"minimum": 0, "maximum": 1})
+    min_precision: float | None = Field(None, description="the calibrated per-object thresholds promising this "
+                                        "precision (one of the model's, GET /v1/model); unset: the server "
+                                        "default; not together with min_confidence",
+                                        json_schema_extra={"exclusiveMinimum": 0, "exclusiveMaximum": 1})
     views: int | None = Field(None, description="test-time crop views per detection, 1, 3, 5 or 9 (more: slower, "
                               "usually more accurate); unset: the server's PVIT6D_VIEWS")
     box_fit: bool | None = Field(None, description="fit each translation to its detection box (for tight "
@@ -75,6 +79,9 @@ class PoseOut(BaseModel):
     t: list[float] = Field(description="translation model -> camera, millimetres")
     t_m: list[float] = Field(description="translation model -> camera, metres")
     quaternion: list[float] = Field(description="rotation as a unit quaternion w, x, y, z")
+    threshold: float = Field(description="the threshold applied: its object's calibrated one, or the global one")
+    calibrated_precision: float | None = Field(description="the precision the calibrated threshold promises; "
+                                               "null when a global threshold applied")
 
 
 class RejectedOut(BaseModel):
@@ -82,7 +89,10 @@ class RejectedOut(BaseModel):
     obj_id: int = Field(description="refined class for below_threshold, else the detected class")
     detected_obj_id: int
     confidence: float | None = Field(description="null when no pose was computed")
-    reason: Literal["below_threshold", "unknown_object", "box_outside_image"]
+    reason: Literal["below_threshold", "not_calibrated", "unknown_object", "box_outside_image"]
+    threshold: float | None = Field(None, description="the threshold missed (below_threshold); else null")
+    calibrated_precision: float | None = Field(None, description="the calibrated precision judged at "
+                                               "(below_threshold, not_calibrated); null for a global threshold")
 
 
 class ModelSummaryOut(BaseModel):
@@ -98,7 +108,9 @@ class PosesResponse(BaseModel):
     rejected: list[RejectedOut]
     timings_ms: dict[str, float] = Field(description="decode, preprocess, queue, inference, postprocess, total")
     model: ModelSummaryOut
-    min_confidence: float = Field(description="the threshold applied")
+    min_confidence: float | None = Field(description="the global threshold applied; null when calibrated "
+                                         "per-object thresholds applied")
+    min_precision: float | None = Field(description="the calibrated precision applied; null for a global threshold")
 
 
 class ErrorDetail(BaseModel):

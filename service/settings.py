@@ -62,8 +62,14 @@ class ServiceSettings(BaseSettings):
     views: int = Field(1, description="test-time views: crops per detection whose poses are "
                                        "combined (pvit6d/geometry/crop_views.py); a detection counts "
                                        "as V crops against max_batch_rois and max_queue_rois")
-    min_confidence: float = Field(0.0, ge=0.0, le=1.0, description="default confidence threshold; a request "
-                                  "may set its own")
+    min_confidence: float | Literal["auto", "calibrated"] = Field(
+        "auto", description="default threshold: a number in [0, 1] for every object, 'calibrated' for the "
+        "model's per-object thresholds (pvit6d/calibration.py), 'auto': 'calibrated' when the model carries a "
+        "calibration, else 0 (resolved when the model is loaded, service/thresholds.py); a request may set "
+        "its own min_confidence or min_precision")
+    min_precision: float | None = Field(None, gt=0.0, lt=1.0, description="which stored calibration applies "
+                                        "by default (its promised precision); unset: the highest the model "
+                                        "carries. One the model does not carry fails the model load")
 
     # -- limits -------------------------------------------------------------------------------
     max_body_bytes: int = Field(16 * MIB, ge=1024, description="largest REST request body")
@@ -131,6 +137,21 @@ class ServiceSettings(BaseSettings):
             raise ValueError(f"must be one of {', '.join(map(str, VIEW_COUNTS))} (crops per detection), got {v}")
         return v
 
+    @field_validator("min_confidence", mode="before")
+    @classmethod
+    def _parse_min_confidence(cls, v: Any) -> Any:
+        expected = "expected a number in [0, 1], 'calibrated' or 'auto'"
+        if isinstance(v, str):
+            if v.strip().lower() in ("auto", "calibrated"):
+                return v.strip().lower()
+            try:
+                v = float(v)
+            except ValueError:
+                raise ValueError(expected) from None
+        if isinstance(v, bool) or not isinstance(v, int | float) or not 0.0 <= v <= 1.0:
+            raise ValueError(expected)
+        return float(v)
+
     @field_validator("device")
     @classmethod
     def _check_device(cls, v: str) -> str:
@@ -178,6 +199,9 @@ class ServiceSettings(BaseSettings):
             problems.append("PVIT6D_HTTP_TLS needs PVIT6D_TLS_CERT and PVIT6D_TLS_KEY")
         if self.http_port == self.grpc_port and self.http_port != 0:
             problems.append(f"PVIT6D_HTTP_PORT and PVIT6D_GRPC_PORT are both {self.http_port}")
+        if self.min_precision is not None and isinstance(self.min_confidence, float):
+            problems.append(f"PVIT6D_MIN_PRECISION ({self.min_precision:g}) picks calibrated thresholds, but "
+                            f"PVIT6D_MIN_CONFIDENCE ({self.min_confidence:g}) sets a global one: unset one of them")
         if self.max_detections * self.views > self.max_queue_rois:
             problems.append(f"PVIT6D_MAX_DETECTIONS ({self.max_detections}) at PVIT6D_VIEWS ({self.views}) is "
                             f"{self.max_detections * self.views} crops, over PVIT6D_MAX_QUEUE_ROIS "

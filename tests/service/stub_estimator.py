@@ -4,7 +4,8 @@ It honours the estimator contract the engine relies on (prepare -> RoIs + reject
 one PoseEstimate per RoI, in order) without a network: the "pose" of a RoI is the identity rotation
 at a depth made from its box, so results are checkable. Hooks: `gate` (predict waits on it),
 `fail_every` (every n-th batch raises), `hang_s` (a batch sleeps that long), `seen` (every RoI
-that reached predict).
+that reached predict). `confidences` ({obj_id: score}) overrides `confidence` per object and
+`calibration` (a CalibrationSet) stands for the checkpoint's, so thresholds can be checked exactly.
 """
 
 from __future__ import annotations
@@ -53,6 +54,8 @@ class StubEstimator:
         self.batches: list[int] = []
         self.seen: list[Any] = []
         self.last_options: dict[str, Any] | None = None  # views and box_fit of the last prepare
+        self.confidences: dict[int, float] = {}
+        self.calibration: Any = None
         self._lock = threading.Lock()
 
     @property
@@ -100,8 +103,9 @@ class StubEstimator:
         out = []
         for r in rois:
             x, y, w, _ = getattr(r, "bbox", (0.0, 0.0, 1.0, 1.0))
+            conf = self.confidences.get(r.obj_id, self.confidence)
             out.append(PoseEstimate(
-                detection=r.detection, obj_id=r.obj_id, detected_obj_id=r.obj_id, confidence=self.confidence,
-                detected_confidence=self.confidence, R=np.eye(3), t=np.array([x, y, 1000.0 + w]),
+                detection=r.detection, obj_id=r.obj_id, detected_obj_id=r.obj_id, confidence=conf,
+                detected_confidence=conf, R=np.eye(3), t=np.array([x, y, 1000.0 + w]),
                 quaternion=np.array([1.0, 0.0, 0.0, 0.0])))
         return out

@@ -136,6 +136,14 @@ CASES = [
     Case("threshold out of range", 400, "INVALID_ARGUMENT", "invalid_min_confidence",
          fields=with_fields(min_confidence=1.5)),
     Case("views not a crop count", 400, "INVALID_ARGUMENT", "invalid_views", fields=with_fields(views=4)),
+    Case("min_precision outside (0, 1)", 400, "INVALID_ARGUMENT", "invalid_min_precision",
+         fields=with_fields(min_precision=1.0)),
+    Case("min_precision the model does not carry", 400, "INVALID_ARGUMENT", "unknown_precision",  # uncalibrated
+         fields=with_fields(min_precision=0.9)),
+    Case("min_precision with min_confidence", 400, "INVALID_ARGUMENT", "conflicting_thresholds",
+         fields=with_fields(min_precision=0.9, min_confidence=0.5)),
+    Case("min_precision as a string", 400, "INVALID_ARGUMENT", "invalid_request", rest_only=True,
+         fields=with_fields(min_precision="0.9")),
     Case("more crops than the queue holds", 400, "INVALID_ARGUMENT", "too_many_crops",  # 8 x 9 = 72 > 64
          fields=with_fields(detections=[dict(GOOD_DETS[0]) for _ in range(8)], views=9)),
     Case("box_fit as a string", 400, "INVALID_ARGUMENT", "invalid_request", rest_only=True,
@@ -204,7 +212,7 @@ def grpc_bytes(case: Case) -> bytes:
         else:
             kwargs["camera"] = c.Camera(pinhole=c.Pinhole(**cam))
     kwargs["detections"] = [c.Detection(obj_id=d["obj_id"], bbox=d["bbox"]) for d in f.get("detections", [])]
-    for key in ("min_confidence", "views"):
+    for key in ("min_confidence", "min_precision", "views"):
         if key in f:
             kwargs[key] = f[key]
     return c.EstimatePosesRequest(**kwargs).SerializeToString()
