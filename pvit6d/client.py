@@ -6,7 +6,8 @@
                                  detections=[{"obj_id": 1, "bbox": [100, 120, 80, 60]}])
     answer["poses"][0]["R"], answer["poses"][0]["t"]   # row-major 3x3, millimetres
 
-camera: (fx, fy, cx, cy), a 3x3 K, or a dict {"fx", "fy", "cx", "cy"} / {"K": 3x3}. detections:
+camera: (fx, fy, cx, cy), a 3x3 K, or the REST / gRPC JSON `camera`: {"fx", "fy", "cx", "cy"}, {"K": 3x3}
+or {"K": {"values": [9, row-major]}}. detections:
 dicts {obj_id, bbox [x, y, w, h] px, score?} or objects with those attributes. image: PNG/JPEG
 bytes or a file path. A failed call raises PoseServiceError with the service's stable `code`.
 """
@@ -246,9 +247,10 @@ class GrpcPoseClient:
         c = self.contract
         cam = camera_dict(camera)
         if "K" in cam:
-            camera_msg = c.Camera(K=c.Matrix3(values=np.asarray(cam["K"], np.float64).reshape(-1).tolist()))
+            K = cam["K"]["values"] if isinstance(cam["K"], dict) else cam["K"]  # {"values": [...]}: as over gRPC
+            camera_msg = c.Camera(K=c.Matrix3(values=np.asarray(K, np.float64).reshape(-1).tolist()))
         else:
-            camera_msg = c.Camera(pinhole=c.Pinhole(**{k: float(cam[k]) for k in ("fx", "fy", "cx", "cy")}))
+            camera_msg = c.Camera(**{k: float(cam[k]) for k in ("fx", "fy", "cx", "cy")})
         dets = [c.Detection(obj_id=d["obj_id"], bbox=d["bbox"], **({"score": d["score"]} if "score" in d else {}))
                 for d in detection_dicts(detections)]
         kwargs: dict[str, Any] = {}

@@ -9,8 +9,8 @@ StreamPoses answers frames in the order sent, processing up to grpc_max_stream_f
 them at once; a bad frame is answered in-band (StreamPosesResponse.error) and the stream goes on.
 Also served: grpc.health.v1 (service "" and "pvit6d.v1.PoseEstimation": SERVING once warmed up,
 NOT_SERVING while loading, draining or stuck; service "liveness": NOT_SERVING once the device worker
-is stuck) and server reflection. Auth (bearer token in `authorization` metadata) covers
-PoseEstimation only.
+is stuck) and server reflection, v1 and v1alpha (service/grpc_reflection.py). Auth (bearer token in
+`authorization` metadata) covers PoseEstimation only.
 """
 
 from __future__ import annotations
@@ -22,14 +22,15 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 from typing import Any
 
 import grpc
+import numpy as np
 from google.protobuf.message import DecodeError
 from grpc_health.v1 import health, health_pb2, health_pb2_grpc
-from grpc_reflection.v1alpha import reflection
 
 from pvit6d.grpc_stubs import METHODS, SERVICE, Contract
 from service.auth import TokenCheck
 from service.domain import PoseRequest, PoseResult, build_request, camera_matrix
 from service.errors import GRPC_CODE_METADATA_KEY, ErrorKind, ServiceError, internal, invalid
+from service.grpc_reflection import enable_reflection
 from service.metrics import ServiceMetrics
 from service.pose_service import PoseService, cancelled_by_deadline
 from service.render import render_png
@@ -37,6 +38,7 @@ from service.settings import ServiceSettings
 
 log = logging.getLogger("pvit6d.service.grpc")
 LIVENESS_SERVICE = "liveness"
+PINHOLE_FIELDS = ("fx", "fy", "cx", "cy")
 
 
 def server_options(settings: ServiceSettings) -> list[tuple[str, Any]]:
@@ -72,6 +74,24 @@ def server_credentials(settings: ServiceSettings) -> grpc.ServerCredentials | No
     return grpc.ssl_server_credentials([(key, chain)], root_certificates=ca, require_client_auth=ca is not None)
 
 
+def camera_from_message(camera: Any) -> np.ndarray:
+    """Camera -> K (3, 3), with REST's rules: fx, fy, cx, cy (all four) or K; the deprecated `pinhole` too."""
+    given = [camera.HasField(k) for k in PINHOLE_FIELDS]
+    which = camera.WhichOneof("intrinsics")
+    if any(given):
+        if which is not None:
+            raise invalid("invalid_request", f"camera: give either fx, fy, cx, cy or {which}, not both")
+        if not all(given):
+            raise invalid("invalid_request", "camera: give fx, fy, cx, cy (all four) or K")
+        return camera_matrix(*(getattr(camera, k) for k in PINHOLE_FIELDS))
+    if which == "pinhole":
+        p = camera.pinhole
+        return camera_matrix(p.fx, p.fy, p.cx, p.cy)
+    if which == "K":
+        return camera_matrix(K=list(camera.K.values))
+    raise invalid("invalid_request", "camera: give fx, fy, cx, cy (all four) or K")
+
+
 def parse_request(contract: Contract, raw: bytes, settings: ServiceSettings, deadline: float | None) -> PoseRequest:
     """EstimatePosesRequest bytes -> PoseRequest (same value checks and codes as REST)."""
     try:
@@ -79,15 +99,8 @@ def parse_request(contract: Contract, raw: bytes, settings: ServiceSettings, dea
     except (DecodeError, ValueError, RuntimeError) as exc:
         raise invalid("invalid_message", f"the request is not a valid EstimatePosesRequest: {exc}") from None
     if not msg.HasField("camera"):
-        raise invalid("invalid_request", "camera is required (pinhole fx, fy, cx, cy or K)")
-    which = msg.camera.WhichOneof("intrinsics")
-    if which == "pinhole":
-        p = msg.camera.pinhole
-        K = camera_matrix(p.fx, p.fy, p.cx, p.cy)
-    elif which == "K":
-        K = camera_matrix(K=list(msg.camera.K.values))
-    else:
-        raise invalid("invalid_request", "camera needs pinhole (fx, fy, cx, cy) or K")
+        raise invalid("invalid_request", "camera is required (fx, fy, cx, cy or K)")
+    K = camera_from_message(msg.camera)
     dets = [(d.obj_id, list(d.bbox), d.score if d.HasField("score") else None) for d in msg.detections]
     return build_request(msg.image, K, dets, max_detections=settings.max_detections,
                          min_confidence=msg.min_confidence if msg.HasField("min_confidence") else None,
@@ -279,6 +292,7 @@ class PoseEstimationServicer:
 
     def _stream_message(self, sequence: int, result: Any, error: ServiceError | None) -> Any:
         c = self.contract
+        sequence &= 0xFFFFFFFF  # uint32 in the contract: wraps after 2^32 frames
         if error is not None:
             return c.StreamPosesResponse(sequence=sequence, error=c.Error(code=error.code, message=error.message,
                                                                           status=error.grpc_status.name))
@@ -310,8 +324,7 @@ class GrpcServer:
         self.server = grpc.aio.server(options=server_options(settings))
         self.server.add_generic_rpc_handlers((generic_handler(self.servicer, contract),))
         health_pb2_grpc.add_HealthServicer_to_server(self.health, self.server)
-        reflection.enable_server_reflection(
-            (SERVICE, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name, reflection.SERVICE_NAME), self.server)
+        enable_reflection(self.server, (SERVICE, health_pb2.DESCRIPTOR.services_by_name["Health"].full_name))
         address = f"{settings.host}:{settings.grpc_port}"
         creds = server_credentials(settings)
         self.port = (self.server.add_secure_port(address, creds) if creds is not None

@@ -192,7 +192,7 @@ async def parse_pose_request(request: Request, settings: ServiceSettings, deadli
             raise invalid("missing_image", "the JSON body lacks image_base64 (base64 PNG or JPEG)")
         image = _b64(body_model.image_base64)
     cam = body_model.camera
-    K = camera_matrix(cam.fx, cam.fy, cam.cx, cam.cy, K=cam.K)
+    K = camera_matrix(cam.fx, cam.fy, cam.cx, cam.cy, K=cam.matrix())
     return build_request(image, K, [(d.obj_id, d.bbox, d.score) for d in body_model.detections],
                          max_detections=settings.max_detections, min_confidence=body_model.min_confidence,
                          image_id=body_model.image_id, deadline=deadline, transport="rest",

@@ -7,11 +7,25 @@ NaN, singular K, threshold range) are checked after, identically for REST and gR
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 _STRICT = ConfigDict(strict=True, extra="forbid")
+UINT32_MAX = 2**32 - 1  # ids are uint32 in the gRPC contract
+
+
+class Matrix3In(BaseModel):
+    """K as the gRPC contract writes it: {"values": [9 numbers, row-major]}."""
+
+    model_config = _STRICT
+    values: list[float] = Field(description="3x3 camera matrix, 9 values, row-major",
+                                json_schema_extra={"minItems": 9, "maxItems": 9})
+
+
+_ROW = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
+KRows = Annotated[list[list[float]], Field(json_schema_extra={"minItems": 3, "maxItems": 3, "items": _ROW})]
+"""K as three nested rows (the shape is checked after, as invalid_intrinsics)."""
 
 
 class CameraIn(BaseModel):
@@ -23,9 +37,8 @@ class CameraIn(BaseModel):
     fy: float | None = Field(None, description="focal length y, px")
     cx: float | None = Field(None, description="principal point x, px")
     cy: float | None = Field(None, description="principal point y, px")
-    K: list[list[float]] | None = Field(None, description="3x3 camera matrix, nested rows", json_schema_extra={
-        "minItems": 3, "maxItems": 3, "items": {"type": "array", "items": {"type": "number"}, "minItems": 3,
-                                                "maxItems": 3}})
+    K: KRows | Matrix3In | None = Field(
+        None, description="3x3 camera matrix: nested rows, or {\"values\": [9 row-major]} as over gRPC")
 
     @model_validator(mode="after")
     def _one_form(self) -> CameraIn:
@@ -36,10 +49,14 @@ class CameraIn(BaseModel):
             raise ValueError("give fx, fy, cx, cy (all four) or K")
         return self
 
+    def matrix(self) -> list[list[float]] | list[float] | None:
+        """K as nested rows or 9 row-major values (service.domain.camera_matrix takes both); None without K."""
+        return self.K.values if isinstance(self.K, Matrix3In) else self.K
+
 
 class DetectionIn(BaseModel):
     model_config = _STRICT
-    obj_id: int = Field(description="object id of the detector's class")
+    obj_id: int = Field(description="object id of the detector's class", ge=0, le=UINT32_MAX)
     bbox: list[float] = Field(description="[x, y, w, h] in pixels", json_schema_extra={"minItems": 4, "maxItems": 4})
     score: float | None = Field(None, description="detector score")
 

@@ -523,8 +523,8 @@ def _kinds() -> list[Kind]:
         return box_fault(kd, rng, [x, y, w, h])
 
     @add("unknown obj_id", 200, "OK", None, rejected="unknown_object")
-    def _(kd, rng):
-        obj = int(rng.choice([0, -1, 3, 77, 2**31 - 1, -(2**31)]) if rng.random() < 0.5 else rng.integers(3, 1 << 30))
+    def _(kd, rng):  # ids are uint32 in the contract
+        obj = int(rng.choice([0, 3, 77, 2**31 - 1, 2**32 - 1]) if rng.random() < 0.5 else rng.integers(3, 1 << 30))
         return case(kd, rng, good_fields(rng, first_det_with(rng, obj_id=obj)))
 
     @add("oversize body", 413, "RESOURCE_EXHAUSTED", "body_too_large")
@@ -544,6 +544,11 @@ def _kinds() -> list[Kind]:
 
     @add("unknown JSON field", I, IA, "invalid_request", protocols="rest")
     def _(kd, rng): return case(kd, rng, unknown_field_fields(rng))
+
+    @add("obj_id outside uint32", I, IA, "invalid_request", protocols="rest")  # gRPC cannot even send one
+    def _(kd, rng):
+        obj = int(rng.choice([-1, -(2**31), 2**32, 2**63 - 1]))
+        return case(kd, rng, good_fields(rng, first_det_with(rng, obj_id=obj)))
 
     @add("multipart without the image part", I, IA, "missing_image", protocols="rest")
     def _(kd, rng):
