@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
               "pvit6d.train", "add_train_arguments", "run_train"),
     "evaluate": ("predict and score every target of a BOP test split",
                  "pvit6d.evaluate", "add_evaluate_arguments", "run_evaluate"),
+    "calibrate": ("per-object confidence thresholds that keep a promised precision, stored with the model",
+                  "pvit6d.calibrate", "add_calibrate_arguments", "run_calibrate"),
     "eval-results": ("score a BOP19 results CSV against a BOP test split",
                      "pvit6d.scoring", "add_eval_results_arguments", "run_eval_results"),
     "serve": ("start the REST + gRPC service", "pvit6d.serve_command", "add_serve_arguments", "run_serve"),

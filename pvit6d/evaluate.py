@@ -15,6 +15,7 @@ import json
 import sys
 import time
 from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -93,9 +94,10 @@ def predict_split(
         image = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
         poses, _ = estimator.estimate(image, scene.cameras[im_id].K, dets)
         elapsed = time.perf_counter() - t0
-        for p in poses:
+        for p in poses:  # refined_obj_id and confidence: the class and score the service judges (calibration)
             rows.append({"scene_id": scene_id, "im_id": im_id, "obj_id": p.detected_obj_id,
-                         "score": p.detected_confidence, "R": p.R, "t": p.t, "time": elapsed})
+                         "score": p.detected_confidence, "R": p.R, "t": p.t, "time": elapsed,
+                         "refined_obj_id": p.obj_id, "confidence": p.confidence})
     return rows
 
 
@@ -122,6 +124,27 @@ def error_breakdown(report: Report, rows: Sequence[dict[str, Any]], scenes: dict
     return summarize(errors, {o.obj_id: o.n_targets for o in report.per_object.values()})
 
 
+@dataclass(frozen=True)
+class ScoredSplit:
+    """A split's poses (BOP19 rows) scored against its ground truth."""
+
+    report: Report
+    rows: list[dict[str, Any]]
+    scenes: dict[int, Any]
+    registry: ObjectRegistry
+
+
+def predict_and_score(estimator: PoseEstimator, dataset_dir: Path, detections_file: str | Path | None = None,
+                      split: str = "test", progress: bool = False) -> ScoredSplit:
+    """Predict every target of a BOP split (GT visible boxes, or a detections file) and score the poses."""
+    targets = load_targets(dataset_dir)
+    scenes = load_ground_truth(dataset_dir, targets, split)
+    registry = ObjectRegistry.from_models_dir(dataset_dir / "models")
+    detections = load_bop22_detections(detections_file) if detections_file else None
+    rows = predict_split(estimator, dataset_dir, targets, scenes, detections, progress)
+    return ScoredSplit(score_estimates(rows, targets, scenes, registry), rows, scenes, registry)
+
+
 def evaluate(
     dataset_dir: str | Path, checkpoint: str | Path | None = None, detections_file: str | Path | None = None,
     out_dir: str | Path | None = None, device: str = "auto", precision: str = "auto", split: str = "test",
@@ -131,12 +154,8 @@ def evaluate(
     dataset_dir = Path(dataset_dir)
     estimator = PoseEstimator.from_checkpoint(checkpoint, device=device, precision=precision, box_fit=box_fit,
                                               views=views)
-    targets = load_targets(dataset_dir)
-    scenes = load_ground_truth(dataset_dir, targets, split)
-    registry = ObjectRegistry.from_models_dir(dataset_dir / "models")
-    detections = load_bop22_detections(detections_file) if detections_file else None
-    rows = predict_split(estimator, dataset_dir, targets, scenes, detections, progress)
-    report = score_estimates(rows, targets, scenes, registry)
+    scored = predict_and_score(estimator, dataset_dir, detections_file, split, progress)
+    report, rows, scenes, registry = scored.report, scored.rows, scored.scenes, scored.registry
     points = confidence_points(report, rows, scenes, registry)
     result = report.to_json()
     rho = spearman(points)
