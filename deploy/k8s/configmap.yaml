@@ -23,7 +23,9 @@ data:
   PVIT6D_MAX_QUEUE_ROIS: "256"
   PVIT6D_RETRY_AFTER_S: "1"
   PVIT6D_WATCHDOG_S: "60"
-  PVIT6D_MIN_CONFIDENCE: "0"
+  # "auto": the model's calibrated per-object thresholds when it carries a calibration, else 0; a number
+  # is one threshold for every object. A request may set min_confidence or min_precision.
+  PVIT6D_MIN_CONFIDENCE: "auto"
   # Fits each translation to its detection box; "false" where the detector's boxes are loose.
   PVIT6D_BOX_FIT: "true"
   # Crops per detection (1, 3, 5, 9): 9 is the most accurate, for about 8x the compute; a request may choose.

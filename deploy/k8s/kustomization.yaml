@@ -17,6 +17,7 @@ resources:
   - hpa.yaml
   - pdb.yaml
   - servicemonitor.yaml
+  - prometheusrule.yaml
 # Where the cluster pulls the image from: push `docker build --build-arg VARIANT=cuda` there.
 images:
   - name: pvit6d

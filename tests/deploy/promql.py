@@ -1,7 +1,7 @@
 """The metric names a PromQL expression reads (enough for dashboard queries; not a full parser).
 
 Label matchers `{...}`, ranges `[...]`, strings, grouping clauses `by (...)` / `without (...)` /
-`on (...)` / `ignoring (...)` / `group_left (...)` / `group_right (...)`, function calls and numbers
+`on (...)` / `ignoring (...)` / `group_left (...)` / `group_right (...)`, offsets, function calls and numbers
 are removed; what is left are the metric names.
 """
 
@@ -21,6 +21,7 @@ def metric_names(expr: str) -> set[str]:
     text = _STRING.sub('""', expr)
     text = re.sub(r"\{[^}]*\}", " ", text)
     text = re.sub(r"\[[^\]]*\]", " ", text)
+    text = re.sub(r"\boffset\s+-?[0-9][0-9a-z]*", " ", text)  # offset 1h
     text = _GROUPING.sub(" ", text)
     text = re.sub(r"\$\{?\w+\}?", " ", text)  # Grafana variables outside brackets
     names = set()

@@ -57,6 +57,8 @@ def test_the_metric_name_reader_finds_names_and_only_names():
     assert promql.metric_names(expr) == {"pvit6d_request_duration_seconds_bucket", "up"}
     assert promql.metric_names("sum(rate(pvit6d_poses_total{outcome=\"below_threshold\"}[5m])) * 1e3") == \
         {"pvit6d_poses_total"}
+    assert promql.metric_names("rate(pvit6d_pose_confidence_bucket[1d] offset 1h) - 0.1") == \
+        {"pvit6d_pose_confidence_bucket"}
 
 
 def test_the_issue_panels_are_there(dash):
@@ -82,6 +84,23 @@ def test_the_issue_panels_are_there(dash):
     assert heat["options"]["calculate"] is False  # the service's buckets, not Grafana's
     variables = {v["name"]: v for v in dash["templating"]["list"]}
     assert "pvit6d_pose_confidence_bucket" in variables["obj_id"]["definition"]
+
+
+def test_the_drift_panels_show_what_the_alerts_compare(dash):
+    """Each confidence-drift alert (deploy/prometheus/rules/) has a panel plotting both sides of its comparison."""
+    rules = {r["alert"]: r["expr"] for g in yaml.safe_load((DEPLOY / "prometheus" / "rules" /
+                                                          "confidence-drift.yml").read_text())["groups"]
+             for r in g["rules"]}
+    for words, alert in (("rejected share vs calibration", "PoseRejectionAboveCalibration"),
+                         ("median pose confidence", "PoseConfidenceMedianFalling")):
+        p = panel(dash, words)
+        assert p["type"] == "timeseries" and len(p["targets"]) == 2, p["title"]
+        shown = set().union(*(promql.metric_names(t["expr"]) for t in p["targets"]))
+        assert shown == promql.metric_names(rules[alert]) - {"pvit6d_pose_confidence_count"}, p["title"]
+        assert all('obj_id=~"$obj_id"' in t["expr"] for t in p["targets"]), p["title"]
+        assert alert in p["description"]
+    median = panel(dash, "median pose confidence")["targets"]
+    assert "[1h]" in median[0]["expr"] and "[1d] offset 1h" in median[1]["expr"]
 
 
 def test_panels_use_the_datasource_variable_and_do_not_overlap(dash):

@@ -26,7 +26,10 @@ from tests.deploy.conftest import DEPLOY, REPO
 K8S = DEPLOY / "k8s"
 KUBERNETES_VERSIONS = ("1.29.0", kubernetes_validate.latest_version())
 CRD_SCHEMAS = {("monitoring.coreos.com/v1", "ServiceMonitor"): Path(__file__).parent / "schemas" /
-               "servicemonitor.schema.json"}
+               "servicemonitor.schema.json",
+               ("monitoring.coreos.com/v1", "PrometheusRule"): Path(__file__).parent / "schemas" /
+               "prometheusrule.schema.json"}
+ALERT_RULES = DEPLOY / "prometheus" / "rules" / "confidence-drift.yml"
 NOT_KUBERNETES_OBJECTS = {"kustomization.yaml", "prometheus-adapter/values.yaml"}
 
 
@@ -97,7 +100,7 @@ def test_every_manifest_validates_against_the_kubernetes_schemas(version):
             kubernetes_validate.validate(doc, version, strict=True)  # raises on any problem
         kinds.add(doc["kind"])
     assert kinds == {"Namespace", "ConfigMap", "Deployment", "Service", "HorizontalPodAutoscaler",
-                     "PodDisruptionBudget", "ServiceMonitor"}
+                     "PodDisruptionBudget", "ServiceMonitor", "PrometheusRule"}
 
 
 def test_the_validators_reject_mistakes(deployment):
@@ -111,6 +114,12 @@ def test_the_validators_reject_mistakes(deployment):
         broken = json.loads(json.dumps(monitor))
         broken["spec"]["endpoints"][0].update(edit)
         assert list(validator.iter_errors(broken)), f"{edit} passed the ServiceMonitor schema"
+    rule = by_kind()["PrometheusRule"]
+    validator = crd_validator(rule["apiVersion"], rule["kind"])
+    for edit in ({"fore": "15m"}, {"for": "15 minutes"}, {"alert": "has spaces"}):
+        broken = json.loads(json.dumps(rule))
+        broken["spec"]["groups"][0]["rules"][0].update(edit)
+        assert list(validator.iter_errors(broken)), f"{edit} passed the PrometheusRule schema"
 
 
 def test_kustomization_lists_every_manifest_once():
@@ -274,6 +283,16 @@ def test_pdb_keeps_one_pod_serving(deployment):
         assert pdb["maxUnavailable"] < hpa["minReplicas"]
     else:
         assert 1 <= pdb["minAvailable"] < hpa["minReplicas"]
+
+
+def test_the_prometheusrule_holds_the_compose_alerting_rules():
+    rule = by_kind()["PrometheusRule"]
+    assert rule["spec"] == yaml.safe_load(ALERT_RULES.read_text()), f"copy {ALERT_RULES.name}'s groups into it"
+    assert rule["metadata"]["labels"]["release"] == by_kind()["ServiceMonitor"]["metadata"]["labels"]["release"]
+    exported = promql.exported_names(ServiceMetrics().render().decode())
+    for group in rule["spec"]["groups"]:
+        for r in group["rules"]:
+            assert promql.metric_names(r["expr"]) <= exported, r["alert"]
 
 
 def test_servicemonitor_scrapes_the_http_service():

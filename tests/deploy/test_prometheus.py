@@ -59,6 +59,9 @@ def test_the_committed_config_is_valid_and_scrapes_the_compose_service():
     assert host in compose["services"] and f"{port}:{port}" in compose["services"][host]["ports"]
     assert "./prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro" in \
         compose["services"]["prometheus"]["volumes"]
+    # the alerting rules: rule_files is relative to the config file, and compose mounts rules/ beside it
+    assert config["rule_files"] == ["rules/*.yml"] and sorted((CONFIG.parent / "rules").glob("*.yml"))
+    assert "./prometheus/rules:/etc/prometheus/rules:ro" in compose["services"]["prometheus"]["volumes"]
 
 
 def query(base: str, expr: str) -> list[dict[str, Any]]:
@@ -85,6 +88,7 @@ def prometheus(deploy_server, tmp_path_factory) -> Iterator[str]:
     config = root / "prometheus.yml"
     target = deploy_server.http_url.removeprefix("http://")
     config.write_text(yaml.safe_dump(scrape_config_for(yaml.safe_load(CONFIG.read_text()), target)))
+    shutil.copytree(CONFIG.parent / "rules", root / "rules")  # as compose mounts them beside the config
     check = subprocess.run([tool("promtool"), "check", "config", str(config)], capture_output=True, text=True,
                            timeout=60)
     assert check.returncode == 0, check.stdout + check.stderr
@@ -146,6 +150,19 @@ def test_prometheus_stores_the_request_duration_histogram(prometheus, deploy_ser
         assert "+Inf" in buckets and buckets["+Inf"] >= N_EACH, buckets
         ordered = [buckets[k] for k in sorted(buckets, key=lambda le: float(le))]
         assert ordered == sorted(ordered), "cumulative buckets"
+
+
+def test_prometheus_loads_the_alerting_rules(prometheus):
+    groups = httpx.get(prometheus + "/api/v1/rules", timeout=10).json()["data"]["groups"]
+    rules = {r["name"]: r for g in groups for r in g["rules"]}
+    assert {"PoseRejectionAboveCalibration", "PoseConfidenceMedianFalling"} <= set(rules)
+    deadline = time.monotonic() + 15
+    while any(r["health"] != "ok" for r in rules.values()):  # "unknown" until first evaluated
+        assert time.monotonic() < deadline, {k: (r["health"], r.get("lastError")) for k, r in rules.items()}
+        time.sleep(0.5)
+        groups = httpx.get(prometheus + "/api/v1/rules", timeout=10).json()["data"]["groups"]
+        rules = {r["name"]: r for g in groups for r in g["rules"]}
+    assert all(r["state"] == "inactive" for r in rules.values())  # no drift on a fresh server
 
 
 def test_every_dashboard_query_evaluates_in_prometheus(prometheus):
