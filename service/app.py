@@ -30,7 +30,9 @@ from service.auth import TokenCheck
 from service.batcher import Batcher
 from service.engine import Engine, EngineState, Estimator
 from service.grpc_server import GrpcServer
+from service.http_protocol import HttpLimits, limited_protocol
 from service.metrics import ServiceMetrics
+from service.open_files import HEADROOM, raise_open_file_limit
 from service.pose_service import PoseService
 from service.rest import create_rest_app
 from service.settings import ServiceSettings
@@ -121,6 +123,11 @@ class ServiceApp:
         self.grpc = GrpcServer(self.service, s, self.metrics, auth, contract)
         self.grpc_port = self.grpc.port
         self.service.add_listener(self.grpc.schedule_health_update)
+        needed = s.max_connections + s.grpc_max_connections + HEADROOM
+        if (open_files := raise_open_file_limit(needed)) < needed:
+            log.warning("the open-file limit is %d, below the %d the connection caps need (PVIT6D_MAX_CONNECTIONS + "
+                        "PVIT6D_GRPC_MAX_CONNECTIONS + %d): past it no connection is accepted", open_files, needed,
+                        HEADROOM)
         self._sock = _bind(s.host, s.http_port)
         self.http_port = self._sock.getsockname()[1]
         rest_app = create_rest_app(self.service, s, self.metrics, auth)
@@ -130,7 +137,8 @@ class ServiceApp:
                           "ssl_cert_reqs": ssl.CERT_NONE}
         config = uvicorn.Config(rest_app, lifespan="off", log_level=s.log_level, access_log=s.access_log,
                                 timeout_graceful_shutdown=max(1, int(s.drain_timeout_s)), server_header=False,
-                                timeout_keep_alive=30, log_config=None, **ssl_kwargs)
+                                timeout_keep_alive=30, log_config=None, ws="none",
+                                http=limited_protocol(HttpLimits.from_settings(s)), **ssl_kwargs)
         self.http = _Uvicorn(config)
         self.batcher.start()
         self.engine.start()

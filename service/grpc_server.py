@@ -58,6 +58,9 @@ def server_options(settings: ServiceSettings) -> list[tuple[str, Any]]:
         ("grpc.http2.min_ping_interval_without_data_ms", int(settings.grpc_min_ping_interval_s * 1000)),
         ("grpc.http2.min_recv_ping_interval_without_data_ms", int(settings.grpc_min_ping_interval_s * 1000)),
         ("grpc.so_reuseport", 0),
+        # connections beyond this are closed at accept; streams beyond this wait in the client (SETTINGS)
+        ("grpc.max_allowed_incoming_connections", settings.grpc_max_connections),
+        ("grpc.max_concurrent_streams", settings.grpc_max_concurrent_streams),
         # 64 KiB of headers, so an oversized token reaches the auth check (UNAUTHENTICATED) instead of
         # gRPC's own 8 KiB limit (RESOURCE_EXHAUSTED)
         ("grpc.max_metadata_size", 64 * 1024),

@@ -78,6 +78,27 @@ class ServiceSettings(BaseSettings):
                                   "image header before decoding")
     max_detections: int = Field(100, ge=1, description="most detections in one request")
 
+    # -- the HTTP edge (service/http_protocol.py) and gRPC connections ---------------------------
+    header_timeout_s: float = Field(10.0, gt=0.0, le=3600.0, description="a request's line and headers must "
+                                    "arrive within this long of the connection's start or of the previous "
+                                    "answer's end (not reset by each byte): 408 and closed; an idle kept-alive "
+                                    "connection is closed then")
+    body_timeout_s: float = Field(10.0, gt=0.0, le=3600.0, description="a request body may take this long plus "
+                                  "1 s for every body_min_rate_bytes_s bytes received: 408 and closed")
+    body_min_rate_bytes_s: int = Field(16384, ge=1, description="the slowest request body accepted (after "
+                                       "body_timeout_s), bytes per second")
+    max_request_line_bytes: int = Field(8192, ge=256, description="longest request line (method, URL, "
+                                        "version): 414")
+    max_header_line_bytes: int = Field(8192, ge=256, description="longest header line (name: value): 431")
+    max_header_bytes: int = Field(64 * 1024, ge=1024, description="request line and headers in all: 431")
+    max_headers: int = Field(100, ge=1, description="most header lines in one request: 431")
+    max_connections: int = Field(4096, ge=1, description="most open REST connections; a new one beyond it is "
+                                 "answered 503 with Retry-After and closed")
+    grpc_max_connections: int = Field(1024, ge=1, description="most open gRPC connections; a new one beyond it "
+                                      "is closed at accept (grpc.max_allowed_incoming_connections)")
+    grpc_max_concurrent_streams: int = Field(100, ge=1, description="most concurrent calls (HTTP/2 streams) on "
+                                             "one gRPC connection; clients queue the ones beyond it")
+
     # -- security -----------------------------------------------------------------------------
     api_token: SecretStr | None = Field(None, description="bearer token required on /v1/* and on gRPC "
                                         "PoseEstimation (health, metrics and docs stay open)")
@@ -199,6 +220,14 @@ class ServiceSettings(BaseSettings):
             problems.append("PVIT6D_HTTP_TLS needs PVIT6D_TLS_CERT and PVIT6D_TLS_KEY")
         if self.http_port == self.grpc_port and self.http_port != 0:
             problems.append(f"PVIT6D_HTTP_PORT and PVIT6D_GRPC_PORT are both {self.http_port}")
+        for name in ("max_request_line_bytes", "max_header_line_bytes"):
+            if getattr(self, name) > self.max_header_bytes:
+                problems.append(f"PVIT6D_{name.upper()} ({getattr(self, name)}) is over PVIT6D_MAX_HEADER_BYTES "
+                                f"({self.max_header_bytes}), which holds the request line and every header line")
+        token_line = len("Authorization: Bearer ") + len(self.api_token.get_secret_value() if self.api_token else "")
+        if self.api_token is not None and token_line > self.max_header_line_bytes:
+            problems.append(f"PVIT6D_API_TOKEN makes an Authorization header line of {token_line} bytes, over "
+                            f"PVIT6D_MAX_HEADER_LINE_BYTES ({self.max_header_line_bytes})")
         if self.min_precision is not None and isinstance(self.min_confidence, float):
             problems.append(f"PVIT6D_MIN_PRECISION ({self.min_precision:g}) picks calibrated thresholds, but "
                             f"PVIT6D_MIN_CONFIDENCE ({self.min_confidence:g}) sets a global one: unset one of them")

@@ -32,7 +32,7 @@ def auth_server(checkpoint_dir):
 
 
 @pytest.mark.parametrize("header", [None, "", "Bearer", "Token " + TOKEN, "bearer wrong-token",
-                                    "Bearer " + TOKEN + "x", "Bearer " + "x" * 10_000, TOKEN])
+                                    "Bearer " + TOKEN + "x", "Bearer " + "x" * 8000, TOKEN])
 def test_rest_refuses_missing_malformed_wrong_and_oversized_tokens(auth_server, header):
     headers = {} if header is None else {"Authorization": header}
     files = {"image": ("i", IMAGE), "request": (None, '{"camera": {"fx": 1, "fy": 1, "cx": 1, "cy": 1}, '
@@ -45,6 +45,11 @@ def test_rest_refuses_missing_malformed_wrong_and_oversized_tokens(auth_server, 
         assert r.json()["error"]["code"] == "unauthenticated"
         assert r.headers["www-authenticate"].startswith("Bearer")
         assert TOKEN not in r.text
+
+
+def test_rest_refuses_a_token_over_the_header_line_limit_before_the_auth_check(auth_server):
+    r = httpx.get(auth_server.http_url + "/v1/objects", headers={"Authorization": "Bearer " + "x" * 10_000}, timeout=10)
+    assert (r.status_code, r.json()["error"]["code"]) == (431, "header_too_large")
 
 
 def test_rest_accepts_the_token_and_health_metrics_docs_stay_open(auth_server):
