@@ -33,6 +33,15 @@ data:
   # PVIT6D_MAX_QUEUE_ROIS to 900 (100 detections x 9) or the service refuses to start.
   PVIT6D_VIEWS: "1"
   PVIT6D_DRAIN_TIMEOUT_S: "30"
+  # The HTTP edge against hostile clients (service/README.md, "Settings"): request heads must arrive
+  # within 10 s (slowloris), bodies at 16 KiB/s after 10 s; open connections are capped (REST beyond it:
+  # 503 + Retry-After; gRPC: closed at accept) and gRPC calls per connection (clients queue beyond it).
+  PVIT6D_HEADER_TIMEOUT_S: "10"
+  PVIT6D_BODY_TIMEOUT_S: "10"
+  PVIT6D_BODY_MIN_RATE_BYTES_S: "16384"
+  PVIT6D_MAX_CONNECTIONS: "4096"
+  PVIT6D_GRPC_MAX_CONNECTIONS: "1024"
+  PVIT6D_GRPC_MAX_CONCURRENT_STREAMS: "100"
   # gRPC clients reconnect every 5 min (GOAWAY), so that their connections spread over new replicas.
   PVIT6D_GRPC_MAX_CONNECTION_AGE_S: "300"
   PVIT6D_GRPC_MAX_CONNECTION_AGE_GRACE_S: "30"
