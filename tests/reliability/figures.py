@@ -54,6 +54,29 @@ ROWS: dict[str, tuple[str, str]] = {
     "batcher_state_machine": ("Batcher state machine (hypothesis)", "no lost, duplicated or misrouted RoI"),
     "malicious_pickle": ("Checkpoint with a malicious pickle", "never executed; the service stays not ready"),
     "checksum_mismatch": ("Checkpoint checksum mismatch", "service not ready, one clear log line"),
+    "calibration_tampered": ("Calibration edited after it was checksummed", "service not ready, one clear log "
+                             "line; the untouched calibration serves"),
+    "slowloris": ("Trickling connections (slowloris), REST", "hundreds, then thousands of connections trickling a "
+                  "request head: every one closed by the server within the head deadline + 1 s; a good client's "
+                  "requests p99 < 1 s meanwhile; the server's open sockets back to their baseline"),
+    "slow_body": ("Slow request bodies, REST", "every body below the least rate closed with a 408 within its deadline "
+                  "+ 1 s"),
+    "hostile_heads": ("Oversized, countless and malformed headers, REST", "each answered 4xx or closed, never 200; "
+                      "the server stays ready"),
+    "smuggling": ("Request smuggling (Content-Length with Transfer-Encoding), REST", "400 or closed, the request "
+                  "hidden behind never answered"),
+    "pipelining": ("Pipelining: valid requests, then garbage, on one connection", "every valid request answered, "
+                   "before the 400"),
+    "connection_caps": ("Connection caps (REST connections, gRPC connections, gRPC streams per connection)",
+                        "enforced exactly at their setting: that many admitted, the next refused (REST 503 + "
+                        "Retry-After, gRPC connection closed, stream waits), admitted again once one closes"),
+    "idle_grpc_streams": ("Idle gRPC streams", "hundreds of streams open without a frame: good calls keep working "
+                          "(p99 < 1 s); RSS growth < 64 MiB; released when closed"),
+    "slow_stream_consumer": ("A slow StreamPoses consumer", "the server works at most a bounded number of frames "
+                             "ahead of what the client reads; its memory bounded; other clients served"),
+    "edge_soak": ("Soak: good traffic beside hostile clients", "minutes of REST + gRPC calls beside trickling, "
+                  "oversized and malformed clients: every good call succeeds; RSS sampled, growth < 32 MiB; "
+                  "sockets back to their baseline"),
     "nagle": ("REST answers on a keep-alive connection (regression: Nagle + delayed ACK)", "median < 20 ms"),
     "gc_freeze": ("Full-GC stalls (regression)", "start-up objects frozen out of the collector once ready"),
 }

@@ -493,6 +493,20 @@ def _kinds() -> list[Kind]:
         v = [-float(rng.uniform(1e-6, 10)), 1 + float(rng.uniform(1e-6, 10)), math.nan, math.inf][int(rng.integers(4))]
         return case(kd, rng, good_fields(rng, min_confidence=v))
 
+    @add("min_precision outside (0, 1)", I, IA, "invalid_min_precision")
+    def _(kd, rng):
+        v = [0.0, 1.0, -float(rng.uniform(1e-6, 10)), 1 + float(rng.uniform(1e-6, 10)), math.nan,
+             math.inf][int(rng.integers(6))]
+        return case(kd, rng, good_fields(rng, min_precision=v))
+
+    @add("min_precision the model does not carry", I, IA, "unknown_precision")  # these servers' model: none
+    def _(kd, rng): return case(kd, rng, good_fields(rng, min_precision=float(rng.uniform(0.01, 0.99))))
+
+    @add("min_precision with min_confidence", I, IA, "conflicting_thresholds")
+    def _(kd, rng):
+        return case(kd, rng, good_fields(rng, min_precision=float(rng.uniform(0.01, 0.99)),
+                                         min_confidence=float(rng.uniform(0, 1))))
+
     @add("nan detector score", I, IA, "invalid_request")
     def _(kd, rng):
         fields = good_fields(rng, first_det_with(rng, score=float(rng.choice([math.nan, math.inf, -math.inf]))))

@@ -6,6 +6,8 @@
   the marker never appears; the bad checkpoints keep the service not ready, the good one serves.
 - Weights whose checksum does not match the sidecar: the service starts, stays not ready (REST,
   gRPC health, pose requests 503 / UNAVAILABLE not_ready) and says why in one ERROR log line.
+- A calibration (calibration.json, per-object thresholds) edited after `save_calibration` recorded
+  its checksum: the same; the copy that was not edited serves its calibration.
 """
 
 from __future__ import annotations
@@ -25,6 +27,7 @@ from pvit6d.client import GrpcPoseClient, PoseServiceError
 from tests.reliability.conftest import real_server_env
 from tests.reliability.service_process import ServiceProcess
 from tests.service import images
+from tests.service.calibrations import STUB_TABLE, calibrated_copy
 
 pytestmark = pytest.mark.reliability
 
@@ -170,3 +173,42 @@ def test_a_checksum_mismatch_keeps_the_service_not_ready_with_one_clear_log_line
     assert all(states)
     assert clear, log[-3000:]
     assert rc == 0
+
+
+def test_a_tampered_calibration_keeps_the_service_not_ready_with_one_clear_log_line(checkpoint_dir, tmp_path, figures):
+    good = calibrated_copy(checkpoint_dir, tmp_path / "calibrated", STUB_TABLE)
+    bad = copy_checkpoint(good, tmp_path / "tampered")
+    path = bad / "calibration.json"
+    data = json.loads(path.read_text())
+    data["calibrations"][0]["objects"]["2"]["threshold"] = 0.05  # object 2 gets a threshold it never earned
+    path.write_text(json.dumps(data, indent=1) + "\n")
+    proc = start(bad, tmp_path / "tampered.log")
+    try:
+        wait_loaded(proc)
+        states = []
+        for _ in range(3):
+            states.append(not_ready_everywhere(proc))
+            time.sleep(0.5)
+        log = proc.log()
+    finally:
+        rc = proc.stop()
+    proc = start(good, tmp_path / "good.log")
+    try:
+        proc.wait_ready(STARTUP_S)
+        serving = httpx.get(proc.http_url + "/v1/model", timeout=10).json()["serving"]
+        good_serves = (serving["min_confidence"], serving["min_precision"]) == (None, 0.9)
+    finally:
+        proc.stop()
+    lines = [ln for ln in log.splitlines() if " ERROR " in ln]
+    clear = (len(lines) == 1 and "stays not ready" in lines[0] and "checksum mismatch" in lines[0]
+             and str(path) in lines[0] and "Traceback" not in log)
+    ok = all(states) and clear and rc == 0 and good_serves
+    figures.record("calibration_tampered", passed=ok,
+                   measured=f"one threshold edited in calibration.json: not ready on REST, gRPC health and pose "
+                            f"requests for {len(states) * 0.5:.1f} s while live; {len(lines)} ERROR line: "
+                            f"\"{lines[0].split(': ', 1)[-1][:110] if lines else ''}...\"; graceful exit {rc}; the "
+                            f"untouched copy {'serves its calibration (0.9)' if good_serves else 'does NOT serve'}",
+                   error_lines=len(lines))
+    assert all(states)
+    assert clear, log[-3000:]
+    assert rc == 0 and good_serves
