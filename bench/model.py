@@ -38,6 +38,7 @@ if str(REPO) not in sys.path:  # `python bench/model.py` from anywhere
     sys.path.insert(0, str(REPO))
 
 from bench.md_section import replace_section  # noqa: E402
+from pvit6d.models.cnn_stem import CnnPatchEmbed  # noqa: E402
 from pvit6d.models.mvitv2 import VARIANTS  # noqa: E402
 from pvit6d.models.pvit6d import create_model  # noqa: E402
 
@@ -176,8 +177,11 @@ def training_row(variant: str, size: int, precision: str, args: argparse.Namespa
     """RoIs/s of full training steps (fwd + bwd + AdamW) in fp32 or under bf16 autocast."""
     torch.manual_seed(0)
     model, fn, _ = make_ours(variant, size)
+    embed = model.backbone.patch_embed
+    if isinstance(embed, CnnPatchEmbed):
+        embed.freeze()  # a hybrid's pretrained stem, frozen as its default config trains it (stem_lr_scale 0)
     model = model.train().to(device)
-    opt = torch.optim.AdamW(model.parameters(), lr=1e-4)
+    opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     images = torch.randn(args.train_batch, 3, size, size, device=device)
 
     def step() -> None:
@@ -237,8 +241,10 @@ def markdown(result: dict[str, Any], flags: str) -> str:
         lines += ["", "bf16: ours cast to bf16, timm under bf16 autocast (its own recipe)."]
     train = result.get("training", [])
     if train:
-        lines += ["", f"### Training speed (fwd + bwd + AdamW, batch {train[0]['batch']}; bf16 = autocast)", "",
-                  "| variant | input | precision | params M | RoIs/s | RoIs per hour |", "|---|---|---|---|---|---|"]
+        lines += ["", f"### Training speed (fwd + bwd + AdamW, batch {train[0]['batch']}; bf16 = autocast)", ""]
+        if any(VARIANTS[r["variant"]].stem != "conv" for r in train):
+            lines += ["Hybrid variants (lite0) with their pretrained stem frozen, as their configs train them.", ""]
+        lines += ["| variant | input | precision | params M | RoIs/s | RoIs per hour |", "|---|---|---|---|---|---|"]
         lines += [f"| {r['variant']} | {r['input']} | {r['precision']} | {r['params_M']:.2f} | "
                   f"{r['train_rois_s']:.1f} | {r['train_rois_s'] * 3600:.0f} |" for r in train]
     return "\n".join(lines) + "\n"
@@ -250,7 +256,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--variants", default="s,b", help="comma list for the inference table")
     parser.add_argument("--batches", default="1,8,32")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--train-variants", default="xxs,xs")
+    parser.add_argument("--train-variants", default="xxs,xs,lite0")
     parser.add_argument("--train-sizes", default="128")
     parser.add_argument("--train-precisions", default="fp32,bf16", help="fp32 and/or bf16 (autocast)")
     parser.add_argument("--train-batch", type=int, default=32)
