@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import re
+
 import pytest
 
 import service.settings as settings_module
@@ -116,4 +118,36 @@ def test_views_reach_the_estimator_and_bad_counts_are_refused(monkeypatch):
     assert estimator_loader(load_settings())().views.count == 5
     monkeypatch.setenv("PVIT6D_VIEWS", "4")
     with pytest.raises(SettingsError, match="PVIT6D_VIEWS: must be one of 1, 3, 5, 9"):
+        load_settings()
+
+
+@pytest.mark.parametrize(("env", "expected"), [
+    ({}, ("auto", None)),
+    ({"PVIT6D_MIN_CONFIDENCE": "calibrated"}, ("calibrated", None)),
+    ({"PVIT6D_MIN_CONFIDENCE": "Calibrated", "PVIT6D_MIN_PRECISION": "0.75"}, ("calibrated", 0.75)),
+    ({"PVIT6D_MIN_PRECISION": "0.9"}, ("auto", 0.9)),
+    ({"PVIT6D_MIN_CONFIDENCE": "0.3"}, (0.3, None)),
+    ({"PVIT6D_MIN_CONFIDENCE": "1"}, (1.0, None)),
+])
+def test_min_confidence_is_a_number_calibrated_or_auto(monkeypatch, env, expected):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    s = load_settings()
+    assert (s.min_confidence, s.min_precision) == expected
+
+
+@pytest.mark.parametrize(("env", "expected"), [
+    ({"PVIT6D_MIN_CONFIDENCE": "strict"}, "PVIT6D_MIN_CONFIDENCE: expected a number in [0, 1], 'calibrated' or "
+                                          "'auto' (got 'strict')"),
+    ({"PVIT6D_MIN_CONFIDENCE": "nan"}, "PVIT6D_MIN_CONFIDENCE: expected a number in [0, 1]"),
+    ({"PVIT6D_MIN_CONFIDENCE": "-0.1"}, "PVIT6D_MIN_CONFIDENCE: expected a number in [0, 1]"),
+    ({"PVIT6D_MIN_PRECISION": "1"}, "PVIT6D_MIN_PRECISION: Input should be less than 1"),
+    ({"PVIT6D_MIN_PRECISION": "0"}, "PVIT6D_MIN_PRECISION: Input should be greater than 0"),
+    ({"PVIT6D_MIN_CONFIDENCE": "0.2", "PVIT6D_MIN_PRECISION": "0.9"},
+     "PVIT6D_MIN_PRECISION (0.9) picks calibrated thresholds, but PVIT6D_MIN_CONFIDENCE (0.2) sets a global"),
+])
+def test_bad_threshold_settings_are_named(monkeypatch, env, expected):
+    for key, value in env.items():
+        monkeypatch.setenv(key, value)
+    with pytest.raises(SettingsError, match=re.escape(expected)):
         load_settings()
