@@ -131,3 +131,22 @@ def test_a_pickle_that_is_not_a_state_dict_is_refused(tmp_path: Path):
     torch.save([torch.zeros(1)], path)
     with pytest.raises(StemWeightsError, match="not a state dict of tensors"):
         read_package_weights(path)
+
+
+def test_folded_batchnorms_compute_the_same_features_and_leave_the_state_dict_alone():
+    embed = CnnPatchEmbed(STEM, 32)
+    load_pretrained_stem(embed.cnn)
+    embed.eval()
+    images = torch.randn(3, 3, 64, 64)
+    keys = set(embed.state_dict())
+    with torch.no_grad():
+        plain, _ = embed(images)
+        embed.fuse_batchnorms()
+        folded, _ = embed(images)
+    assert torch.allclose(plain, folded, atol=1e-4 * float(plain.abs().max()))
+    assert set(embed.state_dict()) == keys and not any("_fused" in k for k in keys)
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in embed.__dict__["_fused_cnn"].modules())
+    embed.train()  # training, not frozen: the stem itself runs again (its weights get gradients)
+    tokens, _ = embed(images)
+    tokens.sum().backward()
+    assert embed.cnn.conv_stem.weight.grad is not None
