@@ -87,14 +87,14 @@ def test_a_missing_package_names_what_to_install(monkeypatch):
 
 
 def test_a_missing_weights_file_is_named(tmp_path: Path):
-    with pytest.raises(StemWeightsError, match="not found: .*nothing.pth"):
+    with pytest.raises(StemWeightsError, match=r"not found: .*nothing\.pth"):
         load_pretrained_stem(EfficientNetStem(STEM), tmp_path / "nothing.pth")
 
 
 def test_a_corrupt_weights_file_is_named(tmp_path: Path):
     path = tmp_path / "corrupt.pth"
     path.write_bytes(package_weights_path(STEM).read_bytes()[:100_000])  # truncated
-    with pytest.raises(StemWeightsError, match="cannot read pretrained stem weights .*corrupt.pth"):
+    with pytest.raises(StemWeightsError, match=r"cannot read pretrained stem weights .*corrupt\.pth"):
         load_pretrained_stem(EfficientNetStem(STEM), path)
 
 
