@@ -2,7 +2,8 @@
 
 Routes: POST /v1/poses (multipart `image` + `request` JSON, or application/json with image_base64),
 POST /v1/poses/render (same request, PNG answer), GET /v1/objects, GET /v1/model, GET /healthz/live,
-GET /healthz/ready (also /v2/health/live and /v2/health/ready), GET /metrics, /docs.
+GET /healthz/ready (also /v2/health/live and /v2/health/ready), GET /metrics, and the pages /docs and /ui
+(service/ui.py: Swagger UI and the service's own page, both without outside assets).
 
 Bodies are read here, not by FastAPI: a Content-Length over the limit is answered 413 before a byte
 is read, and a chunked body is counted as it streams and refused once it passes the limit. A client
@@ -47,6 +48,7 @@ from service.rest_schemas import (
     format_validation_errors,
 )
 from service.settings import ServiceSettings
+from service.ui import add_pages
 
 log = logging.getLogger("pvit6d.service.rest")
 TIMEOUT_HEADER = "x-request-timeout-ms"
@@ -277,10 +279,11 @@ POSE_ERRORS = (400, 401, 413, 500, 503, 504)
 def create_rest_app(service: PoseService, settings: ServiceSettings, metrics: ServiceMetrics,
                     auth: TokenCheck) -> FastAPI:
     """The FastAPI application sharing `service` with the gRPC server."""
-    app = FastAPI(title="PViT-6D pose service", version="1", docs_url="/docs", redoc_url=None,
+    app = FastAPI(title="PViT-6D pose service", version="1", docs_url=None, redoc_url=None,
                   openapi_url="/openapi.json",
                   description="6D object poses from an image, its camera intrinsics and 2D detections. "
                               "Units: pixels and millimetres; R row-major; quaternions w, x, y, z.")
+    add_pages(app)  # /docs from packaged assets, /ui
 
     @app.exception_handler(ServiceError)
     async def _service_error(_: Request, exc: ServiceError) -> JSONResponse:
