@@ -172,3 +172,43 @@ class CalibrationSet:
         if not data["calibrations"]:
             raise CalibrationError("a calibration file needs at least one calibration")
         return cls(tuple(Calibration.from_json(c) for c in data["calibrations"]))
+
+
+@dataclass(frozen=True)
+class ThresholdCheck:
+    """How one object's stored threshold fared on another set of poses (e.g. real images after renderings)."""
+
+    threshold: float | None
+    promised: float  # the calibration's precision
+    calibrated_precision: float | None  # the precision the calibration set measured at the threshold
+    accepted: int
+    correct: int
+    targets: int
+    poses: int
+
+    @property
+    def precision(self) -> float | None:
+        """Share of the accepted poses that are correct (None when nothing was accepted)."""
+        return self.correct / self.accepted if self.accepted else None
+
+    @property
+    def recall(self) -> float:
+        """Correct accepted poses / targets."""
+        return self.correct / max(self.targets, 1)
+
+
+def check_calibration(calibration: Calibration, poses: Sequence[tuple[int, float, bool]],
+                      targets: dict[int, int]) -> dict[int, ThresholdCheck]:
+    """Apply stored thresholds to (obj_id, confidence, correct) poses: per object what is accepted and correct.
+
+    An object without a threshold (or missing from the calibration) accepts nothing, as the service does.
+    """
+    out = {}
+    for obj_id, n in sorted(targets.items()):
+        entry = calibration.threshold(obj_id)
+        threshold = None if entry is None else entry.threshold
+        mine = [(conf, ok) for o, conf, ok in poses if o == obj_id]
+        kept = [ok for conf, ok in mine if threshold is not None and conf >= threshold]
+        out[int(obj_id)] = ThresholdCheck(threshold, calibration.precision, None if entry is None else entry.precision,
+                                          len(kept), sum(kept), n, len(mine))
+    return out

@@ -15,6 +15,7 @@ from pvit6d.calibration import (
     CalibrationSet,
     calibrate,
     calibrate_object,
+    check_calibration,
     wilson_lower_bound,
 )
 
@@ -119,3 +120,15 @@ def tiny_checkpoint(tmp_path: Path) -> Path:
     objects = [{"id": 1, "name": "one", "diameter": 100.0, "extent": [50.0, 50.0, 50.0],
                 "box_min": [-25.0, -25.0, -25.0], "symmetries_discrete": [], "symmetries_continuous": []}]
     return save_checkpoint(tmp_path / "ckpt", model, objects)
+
+
+def test_a_check_applies_stored_thresholds_to_other_poses():
+    cal = calibrate([(1, 0.9, True)] * 30 + [(1, 0.3, False)] * 5 + [(2, 0.9, False)] * 5, {1: 40, 2: 5, 3: 1}, 0.9)
+    assert cal.objects[1].threshold == 0.9 and cal.objects[2].threshold is None
+    other = [(1, 0.95, True), (1, 0.92, False), (1, 0.5, True), (2, 0.99, True), (4, 0.99, True)]
+    checks = check_calibration(cal, other, {1: 4, 2: 1, 4: 1})
+    assert (checks[1].accepted, checks[1].correct, checks[1].poses) == (2, 1, 3)
+    assert checks[1].precision == 0.5 and checks[1].recall == 0.25 and checks[1].promised == 0.9
+    assert checks[1].calibrated_precision == 1.0
+    assert checks[2].accepted == 0 and checks[2].precision is None and checks[2].recall == 0.0  # no threshold
+    assert checks[4].threshold is None and checks[4].accepted == 0  # not in the calibration at all
