@@ -21,7 +21,7 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
     "synth": ("render a BOP-format synthetic dataset from object meshes",
               "pvit6d.synth.generate", "add_synth_arguments", "run_synth"),
     "train": ("train PViT-6D: pvit6d train CONFIG [--key=value ...]",
-              "pvit6d.train", "add_train_arguments", "run_train"),
+              "pvit6d.training.train", "add_train_arguments", "run_train"),
     "evaluate": ("predict and score every target of a BOP test split",
                  "pvit6d.evaluate", "add_evaluate_arguments", "run_evaluate"),
     "calibrate": ("per-object confidence thresholds that keep a promised precision, stored with the model",

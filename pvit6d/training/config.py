@@ -19,7 +19,7 @@ from typing import Any
 import tomllib
 
 from pvit6d.data.augment import AugmentConfig
-from pvit6d.losses import LossConfig
+from pvit6d.training.losses import LossConfig
 
 
 class ConfigError(ValueError):

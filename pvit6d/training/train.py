@@ -1,6 +1,6 @@
 """Training loop for PViT-6D: `pvit6d train CONFIG [--key=value ...]`.
 
-Reads the training config (pvit6d/train_config.py), builds the object registry from the models
+Reads the training config (pvit6d/training/config.py), builds the object registry from the models
 folders, the RoI datasets from the BOP split folders, and trains with the paper's recipe: AdamW,
 linear warm-up then linear decay, gradient-norm clipping, early stopping on the validation ADD(-S)
 recall. bf16 autocast where the device supports it. A run starts from scratch, from MViTv2 ImageNet
@@ -22,6 +22,7 @@ Resume is automatic when OUT_DIR/latest.json exists, and continues exactly where
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import hashlib
 import json
@@ -30,7 +31,7 @@ import os
 import shutil
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -43,14 +44,14 @@ from torch.utils.data import DataLoader, Subset
 
 from pvit6d.data.dataset import RoiDataset, SampleConfig
 from pvit6d.device import resolve_dtype
-from pvit6d.losses import PoseLoss
-from pvit6d.metrics import add_or_adds_error
+from pvit6d.metrics import RECALL_DIAMETER_FRACTION, add_or_adds_error
 from pvit6d.models.checkpoint import Preprocessing, read_sidecar, save_checkpoint
 from pvit6d.models.decode import CropGeometry, decode_poses
 from pvit6d.models.pvit6d import PViT6D, PViT6DConfig
 from pvit6d.objects import ObjectRegistry
-from pvit6d.train_config import TrainConfig, config_to_dict, load_config
-from pvit6d.training_plots import plot_curves
+from pvit6d.training.config import TrainConfig, config_to_dict, load_config
+from pvit6d.training.losses import PoseLoss
+from pvit6d.training.plots import plot_curves
 
 LATEST, BEST = "latest.json", "best.json"
 
@@ -278,7 +279,7 @@ def validate(model: PViT6D, loss_fn: PoseLoss, loader: DataLoader, registry: Obj
             obj = registry[registry.obj_id(int(batch["target_index"][b]))]
             err = add_or_adds_error(R[b].numpy(), t[b].numpy(), batch["R"][b].cpu().double().numpy(),
                                     batch["t"][b].cpu().numpy(), obj.points, obj.symmetric)
-            sums[2] += float(err < 0.1 * obj.diameter)
+            sums[2] += float(err < RECALL_DIAMETER_FRACTION * obj.diameter)
             sums[3] += 1
             sums[4] += float(extra["iou"][b])
     if world > 1:
@@ -476,7 +477,21 @@ def run_train(args: Any) -> int:
     return 0
 
 
-if __name__ == "__main__":
-    from pvit6d.cli import main
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m pvit6d.training.train CONFIG [--key=value ...]` (what torchrun runs): `pvit6d train`'s
+    arguments and exit codes, without the command line above this module."""
+    parser = argparse.ArgumentParser(prog="python -m pvit6d.training.train", description=__doc__.splitlines()[0])
+    add_train_arguments(parser)
+    args, overrides = parser.parse_known_args(argv)
+    args.overrides = overrides
+    try:
+        return run_train(args)
+    except KeyboardInterrupt:
+        return 130
+    except (ValueError, FileNotFoundError, OSError) as exc:
+        print(f"pvit6d train: error: {exc}", file=sys.stderr)
+        return 2
 
-    sys.exit(main(["train", *sys.argv[1:]]))
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -8,10 +8,10 @@ from torch.utils.data import default_collate
 from pvit6d.data.dataset import RoiDataset, SampleConfig
 from pvit6d.geometry.box3d import pose_box_iou
 from pvit6d.geometry.rotation import matrix_to_rotation_6d, rotation_6d_to_matrix
-from pvit6d.losses import LossConfig, PoseLoss
 from pvit6d.models.decode import CropGeometry, decode_poses
 from pvit6d.models.pvit6d import PViT6DOutput
 from pvit6d.objects import ObjectRegistry
+from pvit6d.training.losses import LossConfig, PoseLoss
 
 INPUT_SIZE = 64
 

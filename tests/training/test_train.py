@@ -13,11 +13,11 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from pvit6d.train import LATEST, read_pointer, train
-from pvit6d.train_config import ConfigError, load_config
+from pvit6d.training.config import ConfigError, load_config
+from pvit6d.training.train import LATEST, read_pointer, train
 
 pytestmark = pytest.mark.render
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture(scope="module")
@@ -130,7 +130,7 @@ def test_init_checkpoint_of_another_model_is_refused(mini_dataset, tmp_path, mis
 
 def test_data_epoch_offset_draws_later_epochs_samples(mini_dataset, tmp_path, monkeypatch):
     """A continued run with data_epoch_offset=k sees, at its epoch e, the samples of data epoch e + k."""
-    import pvit6d.train as train_module
+    import pvit6d.training.train as train_module
     from pvit6d.data.dataset import RoiDataset
 
     drawn, augmented = [], []
@@ -182,7 +182,7 @@ def test_two_process_torchrun_ranks_agree(mini_dataset, tmp_path):
     cfg_path = tmp_path / "ddp.json"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node=2",
-           "-m", "pvit6d.train", str(cfg_path)]
+           "-m", "pvit6d.training.train", str(cfg_path)]
     proc = subprocess.run(cmd, cwd=REPO, env=env, capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = Path(cfg.out_dir)
@@ -211,7 +211,7 @@ def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
 
 
 def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before():
-    configs = Path(__file__).resolve().parents[1] / "pvit6d" / "configs"
+    configs = REPO / "pvit6d" / "configs"
     scratch = _stage_chain(configs / "scratch")  # the previous default model's from-scratch chain
     assert len(scratch) >= 8
     assert scratch[0]["variant"] == "xs" and scratch[0]["abs_pos"] is True
