@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 
 from pvit6d.data.bop import load_targets
-from pvit6d.evaluate import gt_detections, target_images
-from pvit6d.scoring import load_ground_truth
+from pvit6d.evaluation.evaluate import gt_detections, target_images
+from pvit6d.evaluation.scoring import load_ground_truth
 
 
 def jittered_detections(dataset_dir: Path, noise: float, seed: int, split: str = "test") -> list[dict]:

@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 
 from pvit6d.data.bop import load_targets
+from pvit6d.evaluation.scoring import load_ground_truth
 from pvit6d.inference import DEFAULT_CHECKPOINT, Detection, PoseEstimator
 from pvit6d.objects import ObjectRegistry
-from pvit6d.scoring import load_ground_truth
 
 LMO_IDS = [1, 5, 6, 8, 9, 10, 11, 12]
 DEMO_IDS = [101, 102, 103, 104, 105]

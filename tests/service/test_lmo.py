@@ -1,5 +1,5 @@
 """On LM-O test images with their ground-truth boxes, the poses served over HTTP equal those of
-`pvit6d evaluate` (pvit6d.evaluate.predict_split) for the same checkpoint."""
+`pvit6d evaluate` (pvit6d.evaluation.evaluate.predict_split) for the same checkpoint."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ import pytest
 
 from pvit6d.client import HttpPoseClient
 from pvit6d.data.bop import load_targets
-from pvit6d.evaluate import predict_split
+from pvit6d.evaluation.evaluate import predict_split
+from pvit6d.evaluation.scoring import load_ground_truth
 from pvit6d.inference import PoseEstimator
 from pvit6d.objects import ObjectRegistry
-from pvit6d.scoring import load_ground_truth
 from tests.service.conftest import make_checkpoint, server_settings
 from tests.service.server_thread import ServerThread
 

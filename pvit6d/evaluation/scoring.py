@@ -369,7 +369,7 @@ def run_eval_results(args: argparse.Namespace) -> int:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = add_eval_results_arguments(
         argparse.ArgumentParser(
-            prog="python -m pvit6d.scoring", description="Score a BOP19 results CSV (ADD(-S) recall, AUC)."
+            prog="python -m pvit6d.evaluation.scoring", description="Score a BOP19 results CSV (ADD(-S) recall, AUC)."
         )
     )
     return run_eval_results(parser.parse_args(argv))

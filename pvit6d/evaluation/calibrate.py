@@ -25,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from pvit6d.calibration import Calibration, CalibrationSet, calibrate, wilson_lower_bound
-from pvit6d.evaluate import ScoredSplit, predict_and_score
+from pvit6d.evaluation.evaluate import ScoredSplit, predict_and_score
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT
 from pvit6d.inference import PoseEstimator
 from pvit6d.models.checkpoint import save_calibration

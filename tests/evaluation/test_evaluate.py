@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from pvit6d.evaluate import main as evaluate_main
-from pvit6d.scoring import score_results
+from pvit6d.evaluation.evaluate import main as evaluate_main
+from pvit6d.evaluation.scoring import score_results
 
 BREAKDOWN_KEYS = {"n_targets", "n_with_estimate", "median_lateral_d", "median_depth_d", "median_rotation_deg",
                   "recall_with_gt_t", "recall_with_gt_R", "flipped_pct"}

@@ -11,10 +11,10 @@ from pathlib import Path
 
 import pytest
 
-from pvit6d import calibrate as calibrate_module
-from pvit6d.calibrate import calibrate_checkpoint
 from pvit6d.calibration import CalibrationSet, wilson_lower_bound
 from pvit6d.cli import main as cli_main
+from pvit6d.evaluation import calibrate as calibrate_module
+from pvit6d.evaluation.calibrate import calibrate_checkpoint
 from pvit6d.inference import DEFAULT_CHECKPOINT
 from pvit6d.models.checkpoint import load_checkpoint
 

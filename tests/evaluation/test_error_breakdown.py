@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pvit6d.error_breakdown import format_breakdown, pose_errors, summarize, symmetric_rotation_angle
+from pvit6d.evaluation.error_breakdown import format_breakdown, pose_errors, summarize, symmetric_rotation_angle
 from pvit6d.objects import ObjectInfo
 
 # A 100 x 60 x 20 mm box (diameter 118.3 mm); its 8 corners are the mesh vertices.

@@ -22,23 +22,23 @@ from typing import Any
 import cv2
 import numpy as np
 
-from pvit6d.confidence_analysis import (
+from pvit6d.data.bop import load_targets
+from pvit6d.data.detections import load_bop22_detections
+from pvit6d.data.results import write_results_csv
+from pvit6d.evaluation.confidence_analysis import (
     ConfidencePoint,
     plot_confidence_vs_iou,
     plot_recall_vs_threshold,
     recall_vs_threshold,
     spearman,
 )
-from pvit6d.data.bop import load_targets
-from pvit6d.data.detections import load_bop22_detections
-from pvit6d.data.results import write_results_csv
-from pvit6d.error_breakdown import format_breakdown, pose_errors, summarize
+from pvit6d.evaluation.error_breakdown import format_breakdown, pose_errors, summarize
+from pvit6d.evaluation.scoring import Report, TargetResult, load_ground_truth, score_estimates
 from pvit6d.geometry.box3d import pose_box_iou
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT, BoxFit
 from pvit6d.geometry.crop_views import SINGLE_VIEW, VIEW_COUNTS, CropViews
 from pvit6d.inference import Detection, PoseEstimator
 from pvit6d.objects import ObjectInfo, ObjectRegistry
-from pvit6d.scoring import Report, TargetResult, load_ground_truth, score_estimates
 
 
 def symmetric_iou(obj: ObjectInfo, R_est: np.ndarray, t_est: np.ndarray, R_gt: np.ndarray, t_gt: np.ndarray) -> float:

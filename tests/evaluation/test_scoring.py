@@ -11,9 +11,7 @@ import pytest
 
 from pvit6d.data.bop import load_scene, load_targets
 from pvit6d.data.results import write_results_csv
-from pvit6d.metrics import adds_error
-from pvit6d.objects import ObjectRegistry
-from pvit6d.scoring import (
+from pvit6d.evaluation.scoring import (
     ScoringError,
     add_eval_results_arguments,
     greedy_match,
@@ -23,6 +21,8 @@ from pvit6d.scoring import (
     score_estimates,
     score_results,
 )
+from pvit6d.metrics import adds_error
+from pvit6d.objects import ObjectRegistry
 from tests.data.synthetic_bop import edit_json, write_dataset
 
 # ../shared/data/lmo/README.md: reference scores of reference_results_dev.csv (BOP toolkit add/adi).
