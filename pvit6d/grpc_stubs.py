@@ -3,7 +3,7 @@
 Nothing generated is committed or edited by hand: `load_contract()` runs grpc_tools.protoc on the
 .proto (into a temporary directory, as a descriptor set; $TMPDIR must be writable), adds the file
 to protobuf's default descriptor pool (so server reflection can serve it) and builds the message
-classes from it. Both the server (service/grpc_server.py) and the client (pvit6d/client.py) use it.
+classes from it. Both the server (service/grpc_server.py) and the client (pvit6d/client/) use it.
 
 The .proto is looked up in $PVIT6D_PROTOS_DIR, then in the `protos/` folder next to the `pvit6d`
 package (the source tree, and installed wheels that ship protos/ beside the packages).
@@ -32,6 +32,8 @@ METHODS = {  # name -> (request streaming, response streaming, request type, res
     "RenderPoses": (False, False, "EstimatePosesRequest", "RenderPosesResponse"),
     "ListObjects": (False, False, "ListObjectsRequest", "ListObjectsResponse"),
 }
+
+ERROR_CODE_METADATA_KEY = "pvit6d-error-code"  # trailing metadata of a gRPC error: its stable code
 
 
 class ProtoContractError(RuntimeError):

@@ -22,6 +22,8 @@ import enum
 
 import grpc
 
+from pvit6d.grpc_stubs import ERROR_CODE_METADATA_KEY
+
 
 class ErrorKind(str, enum.Enum):
     INVALID_INPUT = "invalid_input"
@@ -56,8 +58,8 @@ GRPC_STATUS: dict[ErrorKind, grpc.StatusCode] = {
     ErrorKind.INTERNAL: grpc.StatusCode.INTERNAL,
 }
 
-GRPC_CODE_METADATA_KEY = "pvit6d-error-code"
-"""Trailing-metadata key carrying the stable error code on gRPC."""
+GRPC_CODE_METADATA_KEY = ERROR_CODE_METADATA_KEY
+"""Trailing-metadata key carrying the stable error code on gRPC (the contract's, shared with the client)."""
 
 INTERNAL_MESSAGE = "internal error; the server log has the details"
 

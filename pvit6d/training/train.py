@@ -483,14 +483,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pvit6d.training.train", description=__doc__.splitlines()[0])
     add_train_arguments(parser)
     args, overrides = parser.parse_known_args(argv)
-    args.overrides = overrides
     try:
-        return run_train(args)
+        return run_train(argparse.Namespace(**vars(args), overrides=overrides))
     except KeyboardInterrupt:
         return 130
-    except (ValueError, FileNotFoundError, OSError) as exc:
-        print(f"pvit6d train: error: {exc}", file=sys.stderr)
-        return 2
+    except (ValueError, FileNotFoundError, OSError) as exc:  # as `pvit6d train` reports them
+        parser.exit(2, f"pvit6d train: error: {exc}\n")
 
 
 if __name__ == "__main__":

@@ -10,7 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from pvit6d.serve_command import add_predict_arguments, add_serve_arguments, run_predict, run_serve
+from pvit6d.cli.serve import add_serve_arguments, run_serve
+from pvit6d.client.predict import add_predict_arguments, run_predict
 from tests.service import images
 
 

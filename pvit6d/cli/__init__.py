@@ -1,7 +1,9 @@
 """The `pvit6d` command line: one subcommand per workflow step.
 
-Each subcommand's arguments and work live in the module named below; only the module of the
-subcommand being run is imported, so `pvit6d --help` stays fast and needs no torch.
+Each subcommand's arguments and work live in the module named below, with the role it belongs to
+(training, evaluation, client, synth); only the module of the subcommand being run is imported, so
+`pvit6d --help` stays fast and needs no torch. The command line is the composition root: it sits
+on top of the library (and, for `serve`, of service/), and nothing in the library imports it.
 """
 
 from __future__ import annotations
@@ -28,9 +30,9 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
                   "pvit6d.evaluation.calibrate", "add_calibrate_arguments", "run_calibrate"),
     "eval-results": ("score a BOP19 results CSV against a BOP test split",
                      "pvit6d.evaluation.scoring", "add_eval_results_arguments", "run_eval_results"),
-    "serve": ("start the REST + gRPC service", "pvit6d.serve_command", "add_serve_arguments", "run_serve"),
+    "serve": ("start the REST + gRPC service", "pvit6d.cli.serve", "add_serve_arguments", "run_serve"),
     "predict": ("ask a running service for the poses in one image",
-                "pvit6d.serve_command", "add_predict_arguments", "run_predict"),
+                "pvit6d.client.predict", "add_predict_arguments", "run_predict"),
 }
 
 

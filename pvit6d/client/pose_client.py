@@ -20,9 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from pvit6d.grpc_stubs import load_contract
-
-ERROR_METADATA_KEY = "pvit6d-error-code"
+from pvit6d.grpc_stubs import ERROR_CODE_METADATA_KEY, load_contract
 
 
 class PoseServiceError(RuntimeError):
@@ -321,7 +319,7 @@ class GrpcPoseClient:
 def _grpc_error(exc: Any) -> PoseServiceError:
     code = None
     for key, value in (exc.trailing_metadata() or ()) if hasattr(exc, "trailing_metadata") else ():
-        if key == ERROR_METADATA_KEY:
+        if key == ERROR_CODE_METADATA_KEY:
             code = value if isinstance(value, str) else value.decode()
     status = exc.code().name if hasattr(exc, "code") and exc.code() is not None else "UNKNOWN"
     details = exc.details() if hasattr(exc, "details") else str(exc)
