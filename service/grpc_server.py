@@ -61,6 +61,8 @@ def server_options(settings: ServiceSettings) -> list[tuple[str, Any]]:
         # connections beyond this are closed at accept; streams beyond this wait in the client (SETTINGS)
         ("grpc.max_allowed_incoming_connections", settings.grpc_max_connections),
         ("grpc.max_concurrent_streams", settings.grpc_max_concurrent_streams),
+        # off: a stream's unread frames are held to its 64 KiB window (with BDP probing, ~4 MiB per stream)
+        ("grpc.http2.bdp_probe", int(settings.grpc_bdp_probe)),
         # 64 KiB of headers, so an oversized token reaches the auth check (UNAUTHENTICATED) instead of
         # gRPC's own 8 KiB limit (RESOURCE_EXHAUSTED)
         ("grpc.max_metadata_size", 64 * 1024),

@@ -98,6 +98,10 @@ class ServiceSettings(BaseSettings):
                                       "is closed at accept (grpc.max_allowed_incoming_connections)")
     grpc_max_concurrent_streams: int = Field(100, ge=1, description="most concurrent calls (HTTP/2 streams) on "
                                              "one gRPC connection; clients queue the ones beyond it")
+    grpc_bdp_probe: bool = Field(False, description="let gRPC grow each stream's receive window to the measured "
+                                 "bandwidth-delay product (faster large messages over long-latency links), at the "
+                                 "price of up to ~4 MiB of unread frames per stream parked in the server; off: "
+                                 "HTTP/2's 64 KiB per stream beyond the message being read")
 
     # -- security -----------------------------------------------------------------------------
     api_token: SecretStr | None = Field(None, description="bearer token required on /v1/* and on gRPC "

@@ -26,6 +26,13 @@ def test_each_setting_is_in_the_readme_table_with_its_default(name):
     assert float(row.group(1)) == float(default)
 
 
+def test_bdp_probing_is_off_by_default_and_documented():
+    assert ServiceSettings.model_fields["grpc_bdp_probe"].default is False
+    assert "| `PVIT6D_GRPC_BDP_PROBE` | `false` |" in README.read_text()
+    assert dict(server_options(ServiceSettings()))["grpc.http2.bdp_probe"] == 0
+    assert dict(server_options(ServiceSettings(grpc_bdp_probe=True)))["grpc.http2.bdp_probe"] == 1
+
+
 def test_the_protocol_and_grpc_get_the_settings():
     s = ServiceSettings(max_headers=7, max_connections=9, header_timeout_s=2.5, grpc_max_connections=11,
                         grpc_max_concurrent_streams=13)
