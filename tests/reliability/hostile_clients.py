@@ -18,10 +18,13 @@ from pathlib import Path
 
 import httpx
 
+from pvit6d.client import GrpcPoseClient, PoseServiceError
 from tests.service import images
 
-GOOD_BODY = json.dumps({"camera": images.CAMERA, "detections": [{"obj_id": 1, "bbox": [40.0, 50.0, 60.0, 40.0]}],
-                        "image_base64": base64.b64encode(images.png(images.scene(3))).decode()}).encode()
+GOOD_IMAGE = images.png(images.scene(3))
+GOOD_DETECTIONS = [{"obj_id": 1, "bbox": [40.0, 50.0, 60.0, 40.0]}]
+GOOD_BODY = json.dumps({"camera": images.CAMERA, "detections": GOOD_DETECTIONS,
+                        "image_base64": base64.b64encode(GOOD_IMAGE).decode()}).encode()
 
 
 def open_sockets(pid: int) -> int:
@@ -165,3 +168,34 @@ def percentile(values: list[float], q: float) -> float:
         return float("nan")
     ordered = sorted(values)
     return ordered[min(len(ordered) - 1, round(q / 100 * (len(ordered) - 1)))]
+
+
+class GoodGrpc:
+    """EstimatePoses every `every_s` on its own connection, in a thread, timing each answer."""
+
+    def __init__(self, target: str, every_s: float = 0.2) -> None:
+        self.target, self.every_s = target, every_s
+        self.latencies: list[float] = []
+        self.failures: list[str] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self) -> None:
+        with GrpcPoseClient(self.target, timeout_s=30) as rpc:
+            while not self._stop.is_set():
+                t0 = time.monotonic()
+                try:
+                    if len(rpc.estimate(GOOD_IMAGE, images.CAMERA, GOOD_DETECTIONS)["poses"]) != 1:
+                        self.failures.append("wrong answer")
+                except PoseServiceError as exc:
+                    self.failures.append(f"{exc.status} {exc.code}")
+                self.latencies.append(time.monotonic() - t0)
+                self._stop.wait(max(0.0, self.every_s - (time.monotonic() - t0)))
+
+    def __enter__(self) -> GoodGrpc:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self._stop.set()
+        self._thread.join(60)

@@ -13,16 +13,15 @@
 from __future__ import annotations
 
 import asyncio
-import threading
 import time
 
 import grpc
 import pytest
 
-from pvit6d.client import GrpcPoseClient, PoseServiceError
+from pvit6d.client import GrpcPoseClient
 from pvit6d.grpc_stubs import load_contract
 from tests.reliability.conftest import sized
-from tests.reliability.hostile_clients import GoodClient, open_sockets, percentile, wait_for_sockets
+from tests.reliability.hostile_clients import GoodClient, GoodGrpc, open_sockets, percentile, wait_for_sockets
 from tests.reliability.service_process import MIB, ServiceProcess
 from tests.service import images
 
@@ -54,37 +53,6 @@ def stream_call(channel: grpc.aio.Channel):
     contract = load_contract()
     return channel.stream_stream(contract.method_path("StreamPoses"), request_serializer=None,
                                  response_deserializer=contract.StreamPosesResponse.FromString)()
-
-
-class GoodGrpc:
-    """EstimatePoses every `every_s` on its own connection, in a thread, timing each answer."""
-
-    def __init__(self, target: str, every_s: float = 0.2) -> None:
-        self.target, self.every_s = target, every_s
-        self.latencies: list[float] = []
-        self.failures: list[str] = []
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        with GrpcPoseClient(self.target, timeout_s=30) as rpc:
-            while not self._stop.is_set():
-                t0 = time.monotonic()
-                try:
-                    if len(rpc.estimate(IMAGE, images.CAMERA, ONE)["poses"]) != 1:
-                        self.failures.append("wrong answer")
-                except PoseServiceError as exc:
-                    self.failures.append(f"{exc.status} {exc.code}")
-                self.latencies.append(time.monotonic() - t0)
-                self._stop.wait(max(0.0, self.every_s - (time.monotonic() - t0)))
-
-    def __enter__(self) -> GoodGrpc:
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self._stop.set()
-        self._thread.join(60)
 
 
 def test_idle_streams_are_held_within_bounded_memory_while_good_calls_are_served(grpc_server, figures):
