@@ -46,8 +46,8 @@ ROWS: dict[str, tuple[str, str]] = {
                 "within the drain timeout"),
     "sigint": ("SIGINT under load", "readiness drops within 1 s; every accepted request answered correctly; exit 0 "
                "within the drain timeout"),
-    "auth": ("Auth on", "missing/malformed/wrong/oversized tokens: 401 / UNAUTHENTICATED; token never in logs; health "
-             "open"),
+    "auth": ("Auth on", "missing/malformed/wrong/oversized tokens: 401 / UNAUTHENTICATED (REST: 431 for a header "
+             "line over 8 KiB); token never in logs; health open"),
     "tls": ("TLS and mutual TLS", "good certificates work; a client certificate from another CA fails; no plaintext "
             "fallback"),
     "schemathesis": ("OpenAPI fuzzing (schemathesis)", ">= 200 examples per operation, no server error"),

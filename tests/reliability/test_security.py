@@ -2,7 +2,8 @@
 
 Auth: the server in its own process with PVIT6D_API_TOKEN, debug logging and the access log on. Every
 missing, malformed, wrong or oversized token gets 401 / UNAUTHENTICATED on every protected REST route
-and gRPC method; health, metrics and docs answer without a token; the token never appears in the
+and gRPC method (over REST, a header line over PVIT6D_MAX_HEADER_LINE_BYTES is refused first, 431);
+health, metrics and docs answer without a token; the token never appears in the
 server's output, in /metrics or in any answer.
 
 TLS: certificates made by the test with openssl (tests/service/test_security.py). Mutual TLS on gRPC
@@ -23,6 +24,7 @@ import httpx
 import pytest
 
 from pvit6d.client import GrpcPoseClient, HttpPoseClient, PoseServiceError
+from service.settings import ServiceSettings
 from tests.reliability.service_process import ServiceProcess
 from tests.service import images
 from tests.service.conftest import server_settings
@@ -47,6 +49,7 @@ BAD_HEADERS = [  # (what, Authorization header value or None)
     ("1 MiB token", "Bearer " + "z" * (1 << 20)),
 ]
 GRPC_MAX_METADATA = 64 * 1024  # service/grpc_server.py: larger metadata is refused by gRPC itself
+HEADER_LINE_LIMIT = ServiceSettings.model_fields["max_header_line_bytes"].default  # REST: longer lines are 431
 
 
 def rest_routes() -> list[tuple[str, str, dict]]:
@@ -84,7 +87,7 @@ def grpc_calls(channel: grpc.Channel) -> list[tuple[str, Callable[[Any], Any]]]:
 def test_auth_refuses_every_bad_token_and_never_logs_the_good_one(auth_server, figures):
     """gRPC gets the same header values as raw metadata (those legal as metadata and under its limit)."""
     url = auth_server.http_url
-    wrong_rest, answers_rest = [], 0
+    wrong_rest, answers_rest, over_line_rest = [], 0, 0
     leaked_in_answers = False
     for what, header in BAD_HEADERS:
         for method, path, kwargs in rest_routes():
@@ -95,7 +98,11 @@ def test_auth_refuses_every_bad_token_and_never_logs_the_good_one(auth_server, f
             r = httpx.request(method, url + path, headers=headers, timeout=30, **kw)
             answers_rest += 1
             leaked_in_answers |= TOKEN in r.text or TOKEN in str(r.headers)
-            if r.status_code != 401 or r.json()["error"]["code"] != "unauthenticated" \
+            if header is not None and len("Authorization: ") + len(header.encode("latin-1")) > HEADER_LINE_LIMIT:
+                over_line_rest += 1  # refused at the HTTP edge (service/http_protocol.py) before the auth check
+                if (r.status_code, r.json()["error"]["code"]) != (431, "header_too_large"):
+                    wrong_rest.append((what, path, r.status_code))
+            elif r.status_code != 401 or r.json()["error"]["code"] != "unauthenticated" \
                     or not r.headers.get("www-authenticate", "").startswith("Bearer"):
                 wrong_rest.append((what, path, r.status_code))
     wrong_grpc, answers_grpc = [], 0
@@ -139,7 +146,8 @@ def test_auth_refuses_every_bad_token_and_never_logs_the_good_one(auth_server, f
           and "401" in log)
     figures.record("auth", passed=ok,
                    measured=f"{len(BAD_HEADERS)} bad headers x {len(rest_routes())} REST routes = {answers_rest} "
-                            f"answers, {answers_rest - len(wrong_rest)} were 401; {answers_grpc} gRPC calls (4 "
+                            f"answers, {answers_rest - len(wrong_rest)} as expected: 401, or 431 for the "
+                            f"{over_line_rest} whose line is over {HEADER_LINE_LIMIT} B; {answers_grpc} gRPC calls (4 "
                             f"methods, tokens up to 60 KiB), {answers_grpc - len(wrong_grpc)} UNAUTHENTICATED "
                             f"(metadata over gRPC's 64 KiB limit: {over_limit} from gRPC itself); good token ok; 7 "
                             f"health/metrics/docs paths and gRPC health open; token in {len(log) // 1024} KiB of "
