@@ -2,7 +2,7 @@
 # The pvit6d pose service: REST on 8000, gRPC on 50051, the bundled default model inside.
 #
 #   docker build -t pvit6d:cpu .                              CPU image (default)
-#   docker build -t pvit6d:cuda --build-arg VARIANT=cuda .    CUDA image (PyPI's CUDA build of torch)
+#   docker build -t pvit6d:cuda --build-arg VARIANT=cuda .    CUDA image (PyPI's CUDA torch + torchvision)
 #   docker run --rm -p 8000:8000 -p 50051:50051 --stop-timeout 45 pvit6d:cpu
 #   docker run --rm --gpus all -p 8000:8000 -p 50051:50051 --stop-timeout 45 pvit6d:cuda
 #

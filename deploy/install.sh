@@ -9,11 +9,12 @@
 #   --stage deps   create VENV (if absent) and install the pinned dependencies (deploy/*.lock)
 #   --stage app    install the project from DIR (pyproject.toml) without dependencies, then check it
 #   --stage all    both (default)
-#   --variant      cpu (default): the CPU build of torch; cuda: PyPI's CUDA build of torch plus
-#                  deploy/requirements-cuda.lock (its CUDA libraries, pinned)
-#   --torch-index  where torch comes from: auto (default) = https://download.pytorch.org/whl/cpu for cpu,
-#                  PyPI for cuda; pip-config = whatever pip is configured with (tests use this);
-#                  or any index URL
+#   --variant      cpu (default): the CPU builds of torch and torchvision; cuda: PyPI's CUDA builds
+#                  plus deploy/requirements-cuda.lock (their CUDA libraries, pinned)
+#   --torch-index  where torch and torchvision come from (always the same index: torchvision's C++
+#                  operators are built for one torch build): auto (default) =
+#                  https://download.pytorch.org/whl/cpu for cpu, PyPI for cuda; pip-config = whatever
+#                  pip is configured with (tests use this); or any index URL
 #   --src DIR      the folder holding pyproject.toml (default: the folder above this script)
 #   --require-bundled-model   fail unless the installed package holds pvit6d/weights/default/
 #
@@ -67,18 +68,20 @@ if [ "$stage" = deps ] || [ "$stage" = all ]; then
     py="$venv/bin/python"
     # pip and setuptools first (the project is built with the pinned setuptools, without isolation).
     "$py" -m pip install --quiet "$(pin pip)" "$(pin setuptools)"
-    # torch alone from its index (no dependencies from there: those come pinned from the lock below).
-    # Then the lock with --no-deps: exactly the pinned set, nothing resolved beyond it (pip check, in
-    # the app stage, fails if the set is not closed).
+    # torch and torchvision together from torch's index (no dependencies from there: those come pinned
+    # from the lock below; the lock's torch and torchvision pins are then already satisfied). Then the
+    # lock with --no-deps: exactly the pinned set, nothing resolved beyond it (pip check, in the app
+    # stage, fails if the set is not closed).
+    torch_pair() { "$py" -m pip install --quiet --no-deps "$@" "$(pin torch)" "$(pin torchvision)"; }
     case "$torch_index" in
         auto)
             if [ "$variant" = cpu ]; then
-                "$py" -m pip install --quiet --no-deps --index-url https://download.pytorch.org/whl/cpu "$(pin torch)"
+                torch_pair --index-url https://download.pytorch.org/whl/cpu
             else
-                "$py" -m pip install --quiet --no-deps --index-url https://pypi.org/simple "$(pin torch)"
+                torch_pair --index-url https://pypi.org/simple
             fi ;;
-        pip-config) "$py" -m pip install --quiet --no-deps "$(pin torch)" ;;
-        *) "$py" -m pip install --quiet --no-deps --index-url "$torch_index" "$(pin torch)" ;;
+        pip-config) torch_pair ;;
+        *) torch_pair --index-url "$torch_index" ;;
     esac
     if [ "$variant" = cuda ]; then
         [ -f "$cuda_lock" ] || die "the CUDA lock file is missing: $cuda_lock"
@@ -95,8 +98,10 @@ if [ "$stage" = app ] || [ "$stage" = all ]; then
     "$py" -m pip install --quiet --no-deps --no-build-isolation "$src"
     # Every dependency declared in pyproject.toml is satisfied by the pinned set.
     "$py" -m pip check
-    # The installed package imports, and finds its gRPC contract (protos/ installed beside it).
-    "$py" -c "import service.app; from pvit6d.grpc_stubs import protos_dir; print('contract:', protos_dir())"
+    # The installed package imports, and finds its gRPC contract (protos/ installed beside it); timm
+    # imports, and with it torchvision, whose C++ operators fail to load beside another torch build
+    # ('operator torchvision::nms does not exist'): the hybrid models' stem needs both.
+    "$py" -c "import service.app, timm; from pvit6d.grpc_stubs import protos_dir; print('contract:', protos_dir())"
     if [ "$require_model" = 1 ]; then
         "$py" -c "
 import sys
