@@ -1,8 +1,10 @@
-"""Fixtures of the deployment tests: the repository's paths, a small real checkpoint, one server.
+"""Fixtures of the deployment tests: the repository's paths, small real checkpoints, one server.
 
-The checkpoint is PViT-6D's smallest variant ("xxs", 64 px, no SCCA, random seeded weights) for the
-two synthetic objects of tests/data/synthetic_bop.py, saved with save_checkpoint, so the server
-loads it as it loads a trained one (the bundled default model is not needed for these tests).
+The checkpoints are for the two synthetic objects of tests/data/synthetic_bop.py, random seeded
+weights, saved with save_checkpoint, so the server loads them as it loads a trained one (the bundled
+default model is not needed for these tests): PViT-6D's smallest variant ("xxs", 64 px, no SCCA) for
+the shared server, and the hybrid "lite0" (timm's EfficientNet-Lite0 stem, SCCA attn-q as the default
+model's config, 64 px) for the install test, so that the installed service builds the stem with timm.
 """
 
 from __future__ import annotations
@@ -34,14 +36,23 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-@pytest.fixture(scope="session")
-def deploy_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    root = tmp_path_factory.mktemp("deploy-model")
+def _checkpoint(root: Path, variant: str, **overrides: object) -> Path:
     write_models(root / "models")
     registry = ObjectRegistry.from_models_dir(root / "models", load_meshes=False)
     torch.manual_seed(0)
-    model = create_model("xxs", num_objects=len(registry), input_size=64, scca="none")
+    model = create_model(variant, num_objects=len(registry), input_size=64, **overrides)
     return save_checkpoint(root / "checkpoint", model, registry.to_metadata())
+
+
+@pytest.fixture(scope="session")
+def deploy_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _checkpoint(tmp_path_factory.mktemp("deploy-model"), "xxs", scca="none")
+
+
+@pytest.fixture(scope="session")
+def deploy_hybrid_checkpoint(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """lite0 (2.5 M parameters, 10 MB): serving it builds timm's EfficientNet-Lite0 stages."""
+    return _checkpoint(tmp_path_factory.mktemp("deploy-hybrid-model"), "lite0", scca="attn-q")
 
 
 @pytest.fixture(scope="session")

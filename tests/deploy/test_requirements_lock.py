@@ -1,12 +1,13 @@
-"""deploy/requirements.lock pins every runtime dependency of pyproject.toml, within its ranges; the
-CUDA lock adds only the CUDA libraries. (That the pinned set installs, is closed and consistent is
-shown by test_install_script.py, which installs it.)"""
+"""deploy/requirements.lock pins every runtime dependency of pyproject.toml, within its ranges, and a
+torchvision that pairs with its torch; the CUDA lock adds only the CUDA libraries. (That the pinned
+set installs, is closed and consistent is shown by test_install_script.py, which installs it.)"""
 
 from __future__ import annotations
 
 import pytest
 import tomllib
 from packaging.requirements import Requirement
+from packaging.version import Version
 
 from tests.deploy import lockfile
 from tests.deploy.conftest import DEPLOY, REPO
@@ -26,14 +27,24 @@ def test_every_runtime_dependency_is_pinned_inside_its_range():
             f"{req.name}=={pins[name]} is outside pyproject.toml's {req.specifier}"
 
 
-def test_the_build_tools_and_torch_are_pinned_for_both_variants():
+def test_the_build_tools_torch_and_torchvision_are_pinned_for_both_variants():
     pins = lockfile.pins(DEPLOY / "requirements.lock")
-    assert {"pip", "setuptools", "torch"} <= set(pins)
+    assert {"pip", "setuptools", "torch", "torchvision", "timm"} <= set(pins)
     build = tomllib.loads((REPO / "pyproject.toml").read_text())["build-system"]["requires"]
     setuptools = next(Requirement(r) for r in build if Requirement(r).name == "setuptools")
     assert setuptools.specifier.contains(pins["setuptools"])
-    # no local label: 2.13.0 matches the CPU build (2.13.0+cpu) and PyPI's CUDA build alike
-    assert "+" not in pins["torch"]
+    # no local label: 2.14.1 matches the CPU build (2.14.1+cpu) and PyPI's CUDA build alike, and so
+    # does torchvision's pin (install.sh takes both from torch's index)
+    assert "+" not in pins["torch"] and "+" not in pins["torchvision"]
+
+
+def test_torchvision_is_the_release_made_for_the_pinned_torch():
+    # PyTorch's release pairs: torch 2.N goes with torchvision 0.(N+15) (2.0 / 0.15 ... 2.14 / 0.29);
+    # torchvision's compiled operators load only beside the torch release they were built for.
+    pins = lockfile.pins(DEPLOY / "requirements.lock")
+    torch, vision = Version(pins["torch"]), Version(pins["torchvision"])
+    assert torch.major == 2 and vision.major == 0, (torch, vision)
+    assert vision.minor == torch.minor + 15, f"torchvision {vision} does not pair with torch {torch}"
 
 
 def test_the_cuda_lock_only_adds_cuda_libraries():
