@@ -67,6 +67,8 @@ ROWS: dict[str, tuple[str, str]] = {
                   "hidden behind never answered"),
     "pipelining": ("Pipelining: valid requests, then garbage, on one connection", "every valid request answered, "
                    "before the 400"),
+    "parser_choice": ("HTTP parser: plain uvicorn (h11, httptools) against the service", "the service refuses each "
+                      "request (4xx, never 200); the plain parsers are recorded beside it"),
     "connection_caps": ("Connection caps (REST connections, gRPC connections, gRPC streams per connection)",
                         "enforced exactly at their setting: that many admitted, the next refused (REST 503 + "
                         "Retry-After, gRPC connection closed, stream waits), admitted again once one closes"),
@@ -80,6 +82,28 @@ ROWS: dict[str, tuple[str, str]] = {
     "nagle": ("REST answers on a keep-alive connection (regression: Nagle + delayed ACK)", "median < 20 ms"),
     "gc_freeze": ("Full-GC stalls (regression)", "start-up objects frozen out of the collector once ready"),
 }
+
+
+EDGE_NOTES = [
+    "## The HTTP edge: how it is built",
+    "",
+    "REST is served by uvicorn's httptools protocol with a small class around it, service/http_protocol.py (the",
+    "head's limits in service/http_head.py), given to uvicorn as `Config(http=...)`. The row \"HTTP parser\"",
+    "sends the same requests to plain uvicorn with each of its parsers and to the service: httptools alone",
+    "refuses Content-Length with Transfer-Encoding (both orders) but answers a 1 MiB header line and a",
+    "request without Host 200 and has no deadline for a request's head; h11 alone refuses those, but reads a",
+    "Content-Length + Transfer-Encoding request by its chunked body and keeps the connection, so the request",
+    "hidden behind it is served. The parser stays httptools, and the class adds what it lacks: the head",
+    "deadline that trickled bytes do not reset, the body's least rate, the head's limits counted on the raw",
+    "bytes before the parser keeps any of them, the Host check, answers to pipelined requests before a",
+    "refusal, and the cap on open connections. Another ASGI server was not measured: it would replace the",
+    "serving stack every other row measures. gRPC's caps are grpc core's own channel arguments",
+    "(`grpc.max_allowed_incoming_connections`: a connection over the cap is closed at accept;",
+    "`grpc.max_concurrent_streams`: announced in HTTP/2 SETTINGS, so clients queue the calls beyond it);",
+    "a server interceptor sees calls, not connections, so it could not refuse one at accept. BDP probing is off",
+    "(PVIT6D_GRPC_BDP_PROBE): with it, gRPC grew a stream's receive window so that a client could park about",
+    "4 MiB of frames per stream in the server.",
+]
 
 
 class FigureStore:
@@ -154,6 +178,7 @@ def render(data: dict[str, Any]) -> str:
     when = sorted(f["when"] for f in figs.values()) if figs else []
     if when:
         lines += ["", f"Figures recorded between {when[0]} and {when[-1]} (UTC)."]
+    lines += ["", *EDGE_NOTES]
     return "\n".join(lines) + "\n"
 
 

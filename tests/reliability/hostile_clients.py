@@ -9,6 +9,7 @@ import base64
 import contextlib
 import json
 import os
+import re
 import resource
 import socket
 import threading
@@ -54,6 +55,14 @@ def wait_for_sockets(pid: int, at_most: int, timeout_s: float) -> int:
     while (n := open_sockets(pid)) > at_most and time.monotonic() < deadline:
         time.sleep(0.05)
     return n
+
+
+STATUS_LINE = re.compile(rb"HTTP/1\.1 (\d{3}) [^\r\n]*\r\n")
+
+
+def statuses(received: bytes) -> list[str]:
+    """The statuses of the answers in `received`, in order."""
+    return [m.group(1).decode() for m in STATUS_LINE.finditer(received)]
 
 
 def exchange(port: int, data: bytes, timeout_s: float = 10.0) -> tuple[str, bytes]:

@@ -34,6 +34,7 @@ from tests.reliability.hostile_clients import (
     open_sockets,
     percentile,
     raise_own_file_limit,
+    statuses,
     trickle_wave,
     wait_for_sockets,
 )
@@ -202,7 +203,7 @@ def test_smuggling_is_refused_and_the_hidden_request_never_answered(edge_server,
     got = {}
     for what, data in SMUGGLING:
         status, answer = exchange(edge_server.http_port, data)
-        got[what] = (status, answer.count(b"HTTP/1.1 "))
+        got[what] = (status, len(statuses(answer)))
     ok = all(status in ("400", "closed") and answers <= 1 for status, answers in got.values()) and ready(edge_server)
     figures.record("smuggling", passed=ok,
                    measured="; ".join(f"{w}: {s}, {n} answer(s) on the connection" for w, (s, n) in got.items())
@@ -224,10 +225,63 @@ def test_pipelined_valid_requests_are_answered_before_the_400(edge_server, figur
     got = {}
     for what, requests in PIPELINES:
         _, answer = exchange(edge_server.http_port, b"".join(requests) + b"\x01GARBAGE / HTTP/1.1\r\n\r\n")
-        statuses = [answer[i + 9:i + 12].decode() for i in range(len(answer)) if answer.startswith(b"HTTP/1.1 ", i)]
-        got[what] = statuses
+        got[what] = statuses(answer)
     want = {what: ["200"] * len(requests) + ["400"] for what, requests in PIPELINES}
     figures.record("pipelining", passed=got == want,
                    measured="; ".join(f"{w}: answers {' then '.join(s) or 'none'}" for w, s in got.items()),
                    outcomes=got)
     assert got == want
+
+
+async def _echo_app(scope, receive, send) -> None:
+    """A one-route ASGI app for plain uvicorn: answers 200 with the method, path and body length."""
+    size = 0
+    while True:
+        message = await receive()
+        size += len(message.get("body", b""))
+        if not message.get("more_body"):
+            break
+    body = f"{scope['method']} {scope['path']} {size}".encode()
+    await send({"type": "http.response.start", "status": 200, "headers": [(b"content-length", b"%d" % len(body))]})
+    await send({"type": "http.response.body", "body": body})
+
+
+CHOICE_CASES = [  # (what, bytes): what decided between the parsers
+    ("Content-Length, then Transfer-Encoding, a GET behind", SMUGGLING[0][1]),
+    ("Transfer-Encoding, then Content-Length, a GET behind", SMUGGLING[1][1]),
+    ("1 MiB header line", b"GET / HTTP/1.1\r\nHost: t\r\nX: " + b"v" * (1 << 20) + b"\r\n\r\n"),
+    ("HTTP/1.1 without Host", b"GET / HTTP/1.1\r\n\r\n"),
+]
+
+
+def answers(port: int, data: bytes) -> str:
+    _, got = exchange(port, data, timeout_s=3.0)
+    return " + ".join(statuses(got)) or "closed"
+
+
+def test_the_parser_choice_on_plain_uvicorn_and_on_the_service(edge_server, figures):
+    """The same requests on uvicorn with each of its parsers alone (a one-route app) and on the service (httptools
+    with service/http_protocol.py): neither parser alone refuses all of them; the service must."""
+    import uvicorn
+
+    from tests.service.test_signals import free_port
+
+    plain: dict[str, dict[str, str]] = {}
+    for parser in ("h11", "httptools"):
+        port = free_port()
+        server = uvicorn.Server(uvicorn.Config(_echo_app, host="127.0.0.1", port=port, http=parser, lifespan="off",
+                                               log_level="error", log_config=None))
+        thread = threading.Thread(target=server.run, daemon=True)
+        thread.start()
+        while not server.started:
+            time.sleep(0.05)
+        plain[parser] = {what: answers(port, data) for what, data in CHOICE_CASES}
+        server.should_exit = True
+        thread.join(10)
+    service = {what: answers(edge_server.http_port, data) for what, data in CHOICE_CASES}
+    ok = all(a.startswith("4") and "200" not in a for a in service.values())
+    figures.record("parser_choice", passed=ok,
+                   measured="; ".join(f"{what}: h11 {plain['h11'][what]}, httptools {plain['httptools'][what]}, "
+                                      f"the service {service[what]}" for what, _ in CHOICE_CASES),
+                   plain=plain, service=service)
+    assert ok, service
