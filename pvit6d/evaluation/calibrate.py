@@ -25,12 +25,10 @@ from typing import Any
 import numpy as np
 
 from pvit6d.calibration import Calibration, CalibrationSet, calibrate, wilson_lower_bound
-from pvit6d.evaluation.evaluate import ScoredSplit, predict_and_score
+from pvit6d.evaluation.evaluate import Pose, predict_and_score, split_poses
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT
 from pvit6d.inference import PoseEstimator
 from pvit6d.models.checkpoint import save_calibration
-
-Pose = tuple[int, float, bool]  # (obj_id the service judges it as, its confidence, correct)
 
 
 def dataset_digest(dataset_dirs: Sequence[Path], split: str = "test") -> str:
@@ -43,13 +41,6 @@ def dataset_digest(dataset_dirs: Sequence[Path], split: str = "test") -> str:
             h.update(str(path.relative_to(root)).encode() + b"\0")
             h.update(hashlib.sha256(path.read_bytes()).digest())
     return h.hexdigest()
-
-
-def split_poses(scored: ScoredSplit) -> tuple[list[Pose], dict[int, int]]:
-    """Every scored target's pose as (refined obj_id, refined confidence, ADD(-S) correct); targets per object."""
-    poses = [(int(row["refined_obj_id"]), float(row["confidence"]), bool(r.success))
-             for r in scored.report.targets if r.est_index is not None for row in [scored.rows[r.est_index]]]
-    return poses, {o.obj_id: o.n_targets for o in scored.report.per_object.values()}
 
 
 def format_calibration(calibration: Calibration) -> str:

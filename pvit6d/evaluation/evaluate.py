@@ -22,6 +22,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from pvit6d.calibration import CalibrationSet, check_calibration
 from pvit6d.data.bop import load_targets
 from pvit6d.data.detections import load_bop22_detections
 from pvit6d.data.results import write_results_csv
@@ -145,6 +146,34 @@ def predict_and_score(estimator: PoseEstimator, dataset_dir: Path, detections_fi
     return ScoredSplit(score_estimates(rows, targets, scenes, registry), rows, scenes, registry)
 
 
+Pose = tuple[int, float, bool]  # (obj_id the service judges it as, its confidence, ADD(-S) correct)
+
+
+def split_poses(scored: ScoredSplit) -> tuple[list[Pose], dict[int, int]]:
+    """Every scored target's pose as (refined obj_id, refined confidence, ADD(-S) correct); targets per object."""
+    poses = [(int(row["refined_obj_id"]), float(row["confidence"]), bool(r.success))
+             for r in scored.report.targets if r.est_index is not None for row in [scored.rows[r.est_index]]]
+    return poses, {o.obj_id: o.n_targets for o in scored.report.per_object.values()}
+
+
+def calibration_check(calibrations: CalibrationSet, scored: ScoredSplit) -> dict[str, Any]:
+    """Per stored precision and object: the model's thresholds applied to this split's poses (JSON-ready)."""
+    poses, targets = split_poses(scored)
+    out: dict[str, Any] = {}
+    for precision in calibrations.precisions:
+        checks = check_calibration(calibrations.get(precision), poses, targets)
+        out[f"{precision:g}"] = {str(obj_id): {
+            "threshold": c.threshold, "promised": c.promised, "calibrated_precision": c.calibrated_precision,
+            "precision": c.precision, "recall": round(c.recall, 4), "accepted": c.accepted, "correct": c.correct,
+            "poses": c.poses, "targets": c.targets} for obj_id, c in checks.items()}
+        accepted = sum(c.accepted for c in checks.values())
+        correct = sum(c.correct for c in checks.values())
+        out[f"{precision:g}"]["all"] = {"precision": correct / accepted if accepted else None, "accepted": accepted,
+                                       "correct": correct, "recall": round(correct / max(sum(targets.values()), 1), 4),
+                                       "targets": sum(targets.values())}
+    return out
+
+
 def evaluate(
     dataset_dir: str | Path, checkpoint: str | Path | None = None, detections_file: str | Path | None = None,
     out_dir: str | Path | None = None, device: str = "auto", precision: str = "auto", split: str = "test",
@@ -169,6 +198,8 @@ def evaluate(
     result["seconds_per_image"] = round(float(np.mean(times)), 4) if times else None
     result["error_breakdown"] = error_breakdown(report, rows, scenes, registry)
     result["model"] = estimator.model_info
+    if estimator.calibration is not None:  # the stored thresholds against this split's poses
+        result["calibration_check"] = calibration_check(estimator.calibration, scored)
     if out_dir is not None:
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

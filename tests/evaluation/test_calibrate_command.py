@@ -11,16 +11,16 @@ from pathlib import Path
 
 import pytest
 
-from pvit6d.calibration import CalibrationSet, wilson_lower_bound
+from pvit6d.calibration import CalibrationSet, calibrate, wilson_lower_bound
 from pvit6d.cli import main as cli_main
 from pvit6d.evaluation import calibrate as calibrate_module
-from pvit6d.evaluation.calibrate import calibrate_checkpoint
-from pvit6d.inference import DEFAULT_CHECKPOINT
+from pvit6d.evaluation.evaluate import ScoredSplit, calibration_check, predict_and_score, split_poses
+from pvit6d.inference import DEFAULT_CHECKPOINT, PoseEstimator
 from pvit6d.models.checkpoint import load_checkpoint
 
 
 @pytest.fixture(scope="module")
-def predicted(lmo_dir, tmp_path_factory) -> tuple[tuple, Path]:
+def scored(lmo_dir, tmp_path_factory) -> tuple[ScoredSplit, Path]:
     """One prediction of the slice with a copy of the bundled model (without its calibration)."""
     out = tmp_path_factory.mktemp("calibrate")
     ckpt = shutil.copytree(DEFAULT_CHECKPOINT, out / "model")
@@ -28,27 +28,27 @@ def predicted(lmo_dir, tmp_path_factory) -> tuple[tuple, Path]:
     sidecar = json.loads((ckpt / "model.json").read_text())
     sidecar.pop("calibration", None)
     (ckpt / "model.json").write_text(json.dumps(sidecar))
-    return calibrate_checkpoint([lmo_dir], ckpt, [0.5, 0.2]), ckpt
+    return predict_and_score(PoseEstimator.from_checkpoint(ckpt), lmo_dir), ckpt
 
 
 @pytest.fixture(scope="module")
-def calibrated(predicted, lmo_dir, tmp_path_factory) -> tuple[Path, str, Path]:
-    """The command's output, its prediction replaced by the one above (the same arguments)."""
-    result, ckpt = predicted
+def calibrated(scored, lmo_dir, tmp_path_factory) -> tuple[Path, str, Path]:
+    """The command run for real, its one prediction replaced by the one above (the same estimator settings)."""
+    split, ckpt = scored
     out = tmp_path_factory.mktemp("calibrate-out")
     seen = []
 
-    def same_prediction(dirs, checkpoint, precisions, *args, **kwargs):
-        seen.append(([Path(d) for d in dirs], Path(checkpoint), list(precisions)))
-        return result
+    def same_prediction(estimator, dataset_dir, *args, **kwargs):
+        seen.append((estimator.checkpoint.path, Path(dataset_dir), estimator.box_fit is not None))
+        return split
 
     buf = io.StringIO()
     with pytest.MonkeyPatch.context() as mp, contextlib.redirect_stdout(buf):
-        mp.setattr(calibrate_module, "calibrate_checkpoint", same_prediction)
+        mp.setattr(calibrate_module, "predict_and_score", same_prediction)
         code = cli_main(["calibrate", str(lmo_dir), "--checkpoint", str(ckpt), "--precision", "0.5",
                          "--precision", "0.2", "--out", str(out / "cal.json"), "--plot", str(out / "cal.png"),
                          "--save"])
-    assert code == 0 and seen == [([lmo_dir], ckpt, [0.5, 0.2])]
+    assert code == 0 and seen == [(ckpt, lmo_dir, True)]
     return out, buf.getvalue(), ckpt
 
 
@@ -66,8 +66,10 @@ def test_the_written_calibration_is_the_one_saved_and_printed(calibrated, lmo_di
     assert (out / "cal.png").stat().st_size > 5000
 
 
-def test_every_threshold_keeps_its_promise_on_the_poses_it_came_from(predicted):
-    (cals, poses, targets, _), _ = predicted
+def test_every_threshold_keeps_its_promise_on_the_poses_it_came_from(scored):
+    split, _ = scored
+    poses, targets = split_poses(split)
+    cals = [calibrate(poses, targets, 0.5)]
     assert {o.targets for o in cals[0].objects.values()} and sum(targets.values()) == 285
     for obj_id, entry in cals[0].objects.items():
         mine = [(c, ok) for o, c, ok in poses if o == obj_id]
@@ -82,3 +84,20 @@ def test_every_threshold_keeps_its_promise_on_the_poses_it_came_from(predicted):
         for t in lower:
             sel = [ok for c, ok in mine if c >= t]
             assert wilson_lower_bound(sum(sel), len(sel)) < 0.5
+
+
+def test_evaluate_sets_the_stored_thresholds_against_the_poses(calibrated, scored):
+    _, _, ckpt = calibrated
+    split, _ = scored
+    stored = load_checkpoint(ckpt).calibration
+    check = calibration_check(stored, split)
+    assert set(check) == {"0.5", "0.2"}
+    _, targets = split_poses(split)
+    for obj_id, entry in stored.get(0.5).objects.items():
+        got = check["0.5"][str(obj_id)]
+        # calibrated on these very poses: the check finds exactly what the calibration counted
+        assert (got["accepted"], got["correct"], got["targets"]) == (entry.accepted, entry.correct, entry.targets)
+        assert got["threshold"] == entry.threshold and got["promised"] == 0.5
+    total = check["0.5"]["all"]
+    assert total["accepted"] == sum(e.accepted for e in stored.get(0.5).objects.values())
+    assert total["targets"] == sum(targets.values()) == 285
