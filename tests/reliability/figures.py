@@ -7,6 +7,7 @@ a partial run updates only its rows) is `$PVIT6D_RELIABILITY_FIGURES` or build/r
 
     python -m tests.reliability.figures                 # print the table
     python -m tests.reliability.figures --write RELIABILITY.md
+    python -m tests.reliability.figures --write RELIABILITY.md --keep-earlier   # after a partial run
 """
 
 from __future__ import annotations
@@ -149,8 +150,19 @@ def machine() -> dict[str, Any]:
     return {"cores": len(os.sched_getaffinity(0)), "cpu": cpu, "python": platform.python_version()}
 
 
-def render(data: dict[str, Any]) -> str:
-    """RELIABILITY.md: one table, each check with its target and the figure of the last run."""
+def earlier_rows(markdown: str) -> dict[str, str]:
+    """The table rows of an earlier RELIABILITY.md by check name (the first column)."""
+    rows = {}
+    for line in markdown.splitlines():
+        cells = line.split(" | ")
+        if line.startswith("| ") and len(cells) >= 5 and cells[0][2:] not in ("check", "---"):
+            rows[cells[0][2:]] = line
+    return rows
+
+
+def render(data: dict[str, Any], earlier: str | None = None) -> str:
+    """RELIABILITY.md: one table, each check with its target and the figure of the last run. With `earlier` (the
+    previous RELIABILITY.md), a check the figures file has no entry for keeps its earlier row, marked so."""
     m = data.get("machine", {})
     figs = data["figures"]
     lines = [
@@ -167,9 +179,17 @@ def render(data: dict[str, Any]) -> str:
         "|---|---|---|---|---|",
     ]
     keys = list(ROWS) + [k for k in figs if k not in ROWS]
+    kept = earlier_rows(earlier) if earlier else {}
+    kept_checks = []
     for key in keys:
         check, target = ROWS.get(key, (key, ""))
         f = figs.get(key)
+        if f is None and check in kept and " | not run | " not in kept[check]:
+            cells = kept[check].split(" | ")
+            cells[1], cells[3] = target, cells[3].replace(" (earlier run)", "") + " (earlier run)"
+            lines.append(" | ".join(cells))
+            kept_checks.append(check)
+            continue
         if f is None:
             lines.append(f"| {check} | {target} | not run | - | - |")
             continue
@@ -178,6 +198,10 @@ def render(data: dict[str, Any]) -> str:
     when = sorted(f["when"] for f in figs.values()) if figs else []
     if when:
         lines += ["", f"Figures recorded between {when[0]} and {when[-1]} (UTC)."]
+    if kept_checks:
+        lines += ["", f"Rows marked *earlier run* ({len(kept_checks)}) are kept from the RELIABILITY.md before, "
+                  "from an earlier run whose figures file is gone (`--keep-earlier`); the time range above is of "
+                  "the others."]
     lines += ["", *EDGE_NOTES]
     return "\n".join(lines) + "\n"
 
@@ -187,10 +211,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--figures", type=Path, default=Path(os.environ.get("PVIT6D_RELIABILITY_FIGURES",
                                                                             DEFAULT_PATH)))
     parser.add_argument("--write", type=Path, default=None, help="write the Markdown here (default: print it)")
+    parser.add_argument("--keep-earlier", action="store_true", help="keep the rows of the file written to (or "
+                        "RELIABILITY.md) for checks the figures file has no entry for")
     args = parser.parse_args(argv)
     if not args.figures.is_file():
         parser.error(f"no figures at {args.figures}: run `pytest -m reliability tests/reliability` first")
-    text = render(load(args.figures))
+    earlier_path = args.write or REPO / "RELIABILITY.md"
+    earlier = earlier_path.read_text() if args.keep_earlier and earlier_path.is_file() else None
+    text = render(load(args.figures), earlier)
     if args.write:
         args.write.write_text(text)
         print(f"wrote {args.write}")
