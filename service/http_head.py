@@ -52,6 +52,8 @@ class HeadScanner:
     def scan(self, data: bytes) -> int:
         """How many bytes of `data` belong to the head: up to its ending empty line, or all of them while
         it goes on. Raises HeadRefused as soon as a limit is passed (the bytes past it need not be read)."""
+        if self.total == 0 and (taken := self._whole_head(data)):
+            return taken
         pos, n = 0, len(data)
         while pos < n:
             nl = data.find(b"\n", pos)
@@ -82,6 +84,19 @@ class HeadScanner:
         if n:
             self._last = data[n - 1]
         return n
+
+    def _whole_head(self, data: bytes) -> int:
+        """The common case at C speed: a whole head, CRLF lines, within every limit, at the start of `data`: its
+        length; 0 to scan it line by line instead (which also says which limit a head passes)."""
+        end = data.find(b"\r\n\r\n", 0, self.max_head_bytes)
+        if end <= 0 or data.startswith(b"\r\n") or end + 4 > self.max_head_bytes:
+            return 0
+        lines = data[:end].split(b"\r\n")
+        if (len(lines[0]) > self.max_request_line_bytes or len(lines) - 1 > self.max_headers
+                or max(map(len, lines[1:]), default=0) > self.max_header_line_bytes):
+            return 0
+        self.total, self.ended, self._lines, self._last = end + 4, True, len(lines), LF
+        return end + 4
 
     def _check_line(self, content: int) -> None:
         if self._lines == 0:

@@ -3,6 +3,8 @@ the pieces the bytes arrive in."""
 
 from __future__ import annotations
 
+import random
+
 import pytest
 
 from service.http_head import HeadRefused, HeadScanner
@@ -93,3 +95,21 @@ def test_a_cr_split_from_its_lf_is_not_counted_as_content():
     line = "X: " + "v" * (HEADER_LINE - 3)
     s.scan(f"GET / HTTP/1.1\r\n{line}\r".encode())
     assert s.scan(b"\n\r\n") == 3 and s.ended
+
+
+def test_a_whole_head_read_at_once_is_judged_as_when_read_byte_by_byte():
+    """The at-once path (a whole head in one piece) and the line-by-line path agree, at and around every limit."""
+    rng = random.Random(25)
+    for _ in range(400):
+        target = "/" + "a" * rng.choice([0, 10, LINE - 16, LINE - 15, LINE - 14, LINE])
+        lines = ["X: " + "v" * rng.choice([1, HEADER_LINE - 4, HEADER_LINE - 3, HEADER_LINE - 2])
+                 for _ in range(rng.choice([0, 1, HEADERS - 1, HEADERS, HEADERS + 1]))]
+        data = head(target, lines) + b"BODY"
+        outcomes = []
+        for size in (len(data), 1):
+            try:
+                taken, s = scan_in_pieces(data, size)
+                outcomes.append((taken, s.total))
+            except HeadRefused as exc:
+                outcomes.append((exc.status, exc.code))
+        assert outcomes[0] == outcomes[1], (len(target), [len(x) for x in lines], outcomes)
