@@ -28,10 +28,21 @@ def estimator() -> PoseEstimator:
 
 def test_the_bundled_model_is_packaged_and_small():
     files = sorted(p.name for p in Path(DEFAULT_CHECKPOINT).iterdir())
-    assert files == ["model.json", "model.safetensors"]
+    assert files == ["calibration.json", "model.json", "model.safetensors"]
     assert sum(p.stat().st_size for p in Path(DEFAULT_CHECKPOINT).iterdir()) < 50 * 2**20
     sidecar = json.loads((Path(DEFAULT_CHECKPOINT) / "model.json").read_text())
     assert sidecar["model"]["variant"] == "xs" and sidecar["model"]["abs_pos"] is True
+
+
+def test_it_ships_calibrated_on_renderings_at_0_9_and_0_75(estimator):
+    calibration = estimator.calibration
+    assert calibration is not None and calibration.precisions == (0.9, 0.75)
+    for precision in calibration.precisions:
+        cal = calibration.get(precision)
+        assert set(cal.objects) == set(LMO_IDS + DEMO_IDS)
+        assert cal.dataset["name"] == "calib_lmo+calib_demo"  # renderings, never the LM-O test images
+        for entry in cal.objects.values():
+            assert entry.threshold is None or entry.precision_lower >= precision
 
 
 def test_it_knows_the_lmo_objects_and_the_demo_parts(estimator, lmo_dir):
