@@ -14,12 +14,12 @@ export PYOPENGL_PLATFORM ?= osmesa
 serve: $(STAMP)
 	$(VENV)/bin/pvit6d serve
 
-# The default run: everything but the reliability suite (5-10 minutes on 2 cores).
+# The default run: everything but the reliability suite (about 14 minutes on 2 cores).
 test: system-deps $(STAMP)
 	$(VENV)/bin/ruff check .
 	$(PY) -m pytest -q -m "not reliability"
 
-# The reliability suite (tests/reliability, about 4 minutes on 2 cores; .ci/run runs it after `make
+# The reliability suite (tests/reliability, about 10 minutes on 2 cores; .ci/run runs it after `make
 # test`); then RELIABILITY.md is rendered from the figures it recorded.
 test-reliability: system-deps $(STAMP)
 	$(PY) -m pytest -q -m reliability tests/reliability
