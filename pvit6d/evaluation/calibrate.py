@@ -28,7 +28,7 @@ from pvit6d.calibration import Calibration, CalibrationSet, calibrate, wilson_lo
 from pvit6d.evaluation.evaluate import Pose, predict_and_score, split_poses
 from pvit6d.geometry.box_fit import DEFAULT_BOX_FIT
 from pvit6d.inference import PoseEstimator
-from pvit6d.models.checkpoint import save_calibration
+from pvit6d.models.checkpoint import read_calibration, read_sidecar, save_calibration
 
 
 def dataset_digest(dataset_dirs: Sequence[Path], split: str = "test") -> str:
@@ -150,9 +150,7 @@ def run_calibrate(args: argparse.Namespace) -> int:
     if args.plot:
         plot_reliability(poses, targets, calibrations, Path(args.plot), args.confidence_level)
     if args.save:
-        from pvit6d.models.checkpoint import load_checkpoint
-
-        current = load_checkpoint(ckpt).calibration or CalibrationSet(())
+        current = read_calibration(*read_sidecar(ckpt)) or CalibrationSet(())  # checksum checked, no model built
         for cal in calibrations:
             current = current.with_calibration(cal)
         print(f"saved: {save_calibration(ckpt, current)}")
