@@ -3,6 +3,7 @@
 import dataclasses
 import itertools
 import json
+import math
 import os
 import shutil
 import subprocess
@@ -204,10 +205,12 @@ def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
     for before, after in itertools.pairwise(stages):
         differing = {k for k in before if before[k] != after[k]}
         continued = {"out_dir", "init_checkpoint", "data_epoch_offset"}  # every stage changes these
-        assert continued <= differing <= continued | {"epochs", "max_minutes"}, differing
-        last = f"epoch-{before['epochs'] - 1:04d}"
-        assert after["init_checkpoint"] == f"{before['out_dir']}/{last}"
-        assert after["data_epoch_offset"] == before["data_epoch_offset"] + before["epochs"]
+        assert continued <= differing <= continued | {"epochs", "max_minutes", "max_steps"}, differing
+        ran = before["epochs"]  # epochs the stage ran: all of them, or up to the one its max_steps cuts short
+        if before["max_steps"]:
+            ran = min(ran, math.ceil(before["max_steps"] / (before["epoch_size"] // before["batch_size"])))
+        assert after["init_checkpoint"] == f"{before['out_dir']}/epoch-{ran - 1:04d}"
+        assert after["data_epoch_offset"] == before["data_epoch_offset"] + ran
 
 
 def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before():
