@@ -227,6 +227,14 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--azimuth-deg", type=float, default=d.azimuth_deg, **pair)
     parser.add_argument("--inplane-deg", type=float, default=d.inplane_deg, **pair)
     parser.add_argument("--distractors-per-image", type=int, default=d.distractors_per_image, **pair)
+    parser.add_argument("--object-colour-jitter", type=float, default=d.object_colour_jitter,
+                        help=f"per-channel tint of the mesh colours, U(-j, j) (default {d.object_colour_jitter})")
+    parser.add_argument("--object-brightness", type=float, default=d.object_brightness, **pair,
+                        help=f"factor on the mesh colours (default {d.object_brightness[0]} {d.object_brightness[1]})")
+    parser.add_argument("--metallic", type=float, default=d.metallic, **pair,
+                        help=f"objects' metallic factor (default {d.metallic[0]} {d.metallic[1]})")
+    parser.add_argument("--roughness", type=float, default=d.roughness, **pair,
+                        help=f"objects' roughness (default {d.roughness[0]} {d.roughness[1]})")
     parser.add_argument("--image-format", choices=("jpg", "png"), default=d.image_format)
     parser.add_argument("--jpeg-quality", type=int, default=d.jpeg_quality)
     parser.add_argument("--masks", action="store_true", help="also write mask_visib PNGs")
@@ -256,6 +264,10 @@ def run_synth(args: argparse.Namespace) -> int:
         "azimuth_deg": tuple(args.azimuth_deg),
         "inplane_deg": tuple(args.inplane_deg),
         "distractors_per_image": tuple(args.distractors_per_image),
+        "object_colour_jitter": args.object_colour_jitter,
+        "object_brightness": tuple(args.object_brightness),
+        "metallic": tuple(args.metallic),
+        "roughness": tuple(args.roughness),
         "image_format": args.image_format,
         "jpeg_quality": args.jpeg_quality,
         "write_masks": args.masks,

@@ -92,6 +92,8 @@ class SynthOptions:
         _check_between("colour_shift", self.colour_shift, 0.0, 3.0)
         _check_between("light_colour_jitter", self.light_colour_jitter, 0.0, 1.0)
         _check_between("object_colour_jitter", self.object_colour_jitter, 0.0, 1.0)
+        _check_between("metallic", self.metallic[1], 0.0, 1.0)
+        _check_between("roughness", self.roughness[1], 0.0, 1.0)
         _check_between("min_visib_fract", self.min_visib_fract, 0.0, 1.0)
         _check_between("jpeg_quality", self.jpeg_quality, 1, 100)
         _check_between("distance_mm[0]", self.distance_mm[0], 1.0, 1e6)

@@ -153,3 +153,45 @@ def test_cli_renders_a_train_split_with_masks(demo_models_dir: Path, tmp_path: P
     assert (scene / "rgb" / "000001.png").is_file()
     synth_info = json.loads((out / "synth_train.json").read_text())
     assert synth_info["seed"] == 3 and synth_info["obj_ids"] == [101, 102, 103, 104, 105]
+
+
+def test_object_look_flags_change_the_pixels_but_not_the_scenes(demo_models_dir: Path, tmp_path: Path) -> None:
+    """`--object-colour-jitter`, `--object-brightness`, `--metallic`, `--roughness` reach the renderer, and the
+    same seed keeps every pose, box and visibility: a test set that differs from another only in the objects' look."""
+    from pvit6d.cli import main
+
+    look = ["--object-colour-jitter", "0.6", "--object-brightness", "0.4", "1.8", "--metallic", "0.5", "1.0",
+            "--roughness", "0.05", "0.4"]
+    out = {}
+    for name, extra in (("default", []), ("look", look)):
+        out[name] = tmp_path / name
+        args = ["synth", str(demo_models_dir), str(out[name]), "--images", "2", "--workers", "1", "--seed", "5",
+                "--split", "test", "--image-format", "png", "--quiet"]
+        assert main(args + extra) == 0
+    options = json.loads((out["look"] / "synth_test.json").read_text())["options"]
+    assert options["object_colour_jitter"] == 0.6 and options["object_brightness"] == [0.4, 1.8]
+    assert options["metallic"] == [0.5, 1.0] and options["roughness"] == [0.05, 0.4]
+    scene = Path("test") / "000000"
+    for name in ("scene_gt.json", "scene_gt_info.json", "scene_camera.json"):
+        assert (out["default"] / scene / name).read_text() == (out["look"] / scene / name).read_text(), name
+    targets = "test_targets_bop19.json"
+    assert (out["default"] / targets).read_text() == (out["look"] / targets).read_text()
+    a = cv2.imread(str(out["default"] / scene / "rgb" / "000000.png")).astype(np.int16)
+    b = cv2.imread(str(out["look"] / scene / "rgb" / "000000.png")).astype(np.int16)
+    changed = np.abs(a - b).max(axis=2)
+    info = json.loads((out["default"] / scene / "scene_gt_info.json").read_text())["0"]
+    in_boxes = np.zeros(changed.shape, bool)
+    for inst in info:  # the visible boxes, grown by the reach of the blur (motion blur up to 7 px)
+        x, y, w, h = inst["bbox_visib"]
+        in_boxes[max(y - 8, 0):y + h + 8, max(x - 8, 0):x + w + 8] = True
+    assert (changed > 10).sum() > 0.5 * sum(inst["px_count_visib"] for inst in info)  # the objects changed
+    assert not changed[~in_boxes].any()  # and nothing else did
+
+
+def test_object_look_out_of_range_is_refused(demo_models_dir: Path, tmp_path: Path, capsys) -> None:
+    from pvit6d.cli import main
+
+    code = main(["synth", str(demo_models_dir), str(tmp_path / "x"), "--images", "1", "--metallic", "0.2", "1.5",
+                 "--quiet"])
+    assert code != 0 and "metallic must lie in [0.0, 1.0], got 1.5" in capsys.readouterr().err
+    assert not (tmp_path / "x").exists()
