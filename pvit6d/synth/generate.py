@@ -33,13 +33,15 @@ from pvit6d.synth.camera_setup import load_camera_json
 from pvit6d.synth.degradations import composite, degrade
 from pvit6d.synth.distractors import DistractorShape, build_distractor_pool
 from pvit6d.synth.mesh_loading import ObjectModel, load_models
-from pvit6d.synth.options import STYLES, SynthOptions, make_options, options_to_json
-from pvit6d.synth.scene_sampling import sample_scene
+from pvit6d.synth.options import LAYOUTS, STYLES, SynthOptions, make_options, options_to_json
+from pvit6d.synth.scene_sampling import SceneSpec, sample_scene
 from pvit6d.synth.shifted_style import photo_background, sensor_degrade
+from pvit6d.synth.tabletop import RestingPoses, resting_poses, sample_tabletop_scene
 
 SPLITS = ("train", "val", "test")
 DISTRACTOR_POOL_SIZE = 16
 CHUNK_SIZE = 4
+TABLE_TEXTURE_PX = 512
 
 
 @dataclass
@@ -53,6 +55,7 @@ class _Worker:
     split: str
     seed: int
     renderer: Any  # SceneRenderer (imported lazily: it selects the OpenGL platform)
+    resting: list[RestingPoses]  # per model; empty unless the layout is "tabletop"
 
     @classmethod
     def create(cls, models: list[ObjectModel], options: SynthOptions, out_dir: Path, split: str, seed: int) -> _Worker:
@@ -62,23 +65,30 @@ class _Worker:
         renderer = SceneRenderer(
             models, pool, options.camera.width, options.camera.height, options.max_instances_per_object
         )
-        return cls(models, pool, options, out_dir, split, seed, renderer)
+        resting = [resting_poses(m.vertices) for m in models] if options.layout == "tabletop" else []
+        return cls(models, pool, options, out_dir, split, seed, renderer, resting)
+
+    def _scene(self, rng: np.random.Generator) -> SceneSpec:
+        radii = [m.diameter / 2 for m in self.models]
+        if self.options.layout == "tabletop":
+            half_extents = np.array([np.abs(d.vertices).max(axis=0) for d in self.pool])
+            return sample_tabletop_scene(rng, self.resting, radii, half_extents, self.options)
+        return sample_scene(rng, radii, [d.radius for d in self.pool], self.options)
 
     def render_image(self, index: int) -> ImageRecord:
         """Render, degrade and write image `index`; return its annotations."""
         opts = self.options
         scene_id, im_id = divmod(index, opts.images_per_scene)
         scene_seq, background_seq, degrade_seq = np.random.SeedSequence([self.seed, index]).spawn(3)
-        spec = sample_scene(
-            np.random.default_rng(scene_seq),
-            [m.diameter / 2 for m in self.models],
-            [d.radius for d in self.pool],
-            opts,
-        )
-        rendered = self.renderer.render(spec)
+        spec = self._scene(np.random.default_rng(scene_seq))
         shifted = opts.style == "shifted"
         make_background = photo_background if shifted else random_background
-        background = make_background(np.random.default_rng(background_seq), opts.camera.height, opts.camera.width)
+        background_rng = np.random.default_rng(background_seq)
+        background = make_background(background_rng, opts.camera.height, opts.camera.width)
+        table_texture = None
+        if spec.table is not None:  # drawn after the background, so floating scenes keep their bytes
+            table_texture = make_background(background_rng, TABLE_TEXTURE_PX, TABLE_TEXTURE_PX)
+        rendered = self.renderer.render(spec, table_texture)
         image = composite(rendered.rgba, background)
         if shifted and opts.degrade:
             image = sensor_degrade(image, np.random.default_rng(degrade_seq))
@@ -244,6 +254,14 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-degrade", action="store_true", help="no blur, noise, JPEG or colour shifts")
     parser.add_argument("--style", choices=STYLES, default=d.style,
                    help="default (training) or shifted (photo backgrounds, spot lights, a sensor model; for tests)")
+    parser.add_argument("--layout", choices=LAYOUTS, default=d.layout,
+                        help="floating (objects at sampled view angles) or tabletop (resting on a textured plane)")
+    parser.add_argument("--table-elevation-deg", type=float, default=d.table_elevation_deg, **pair,
+                        help="tabletop: camera elevation above the plane")
+    parser.add_argument("--table-roll-deg", type=float, default=d.table_roll_deg, **pair,
+                        help="tabletop: camera roll about its optical axis")
+    parser.add_argument("--table-tile-mm", type=float, default=d.table_tile_mm, **pair,
+                        help="tabletop: side of one repeat of the table texture")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR/<split>")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -274,6 +292,10 @@ def run_synth(args: argparse.Namespace) -> int:
         "min_visib_fract": args.min_visib_fract,
         "degrade": not args.no_degrade,
         "style": args.style,
+        "layout": args.layout,
+        "table_elevation_deg": tuple(args.table_elevation_deg),
+        "table_roll_deg": tuple(args.table_roll_deg),
+        "table_tile_mm": tuple(args.table_tile_mm),
         "overwrite": args.overwrite,
     }
     if args.camera is not None:

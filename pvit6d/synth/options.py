@@ -17,6 +17,9 @@ IMAGE_FORMATS = ("jpg", "png")
 # "default": procedural backgrounds, directional and point lights, Gaussian noise, blur and JPEG (training).
 # "shifted": photographs, spot lights, a sensor model (pvit6d/synth/shifted_style.py): a style to test on only.
 STYLES = ("default", "shifted")
+# "floating": objects at sampled view angles in free space (scene_sampling.py).
+# "tabletop": objects resting on a textured plane seen from above, shadows (tabletop.py).
+LAYOUTS = ("floating", "tabletop")
 
 
 class InvalidSynthOptionError(ValueError):
@@ -69,6 +72,13 @@ class SynthOptions:
 
     style: str = "default"  # one of STYLES
 
+    # Layout (the table-top layout ignores elevation_deg, azimuth_deg and inplane_deg: objects rest on
+    # the plane in stable poses, turned about its normal; the camera looks down at it).
+    layout: str = "floating"  # one of LAYOUTS
+    table_elevation_deg: tuple[float, float] = (10.0, 80.0)  # camera above the table plane
+    table_roll_deg: tuple[float, float] = (-30.0, 30.0)  # camera roll about its optical axis
+    table_tile_mm: tuple[float, float] = (250.0, 1000.0)  # side of one repeat of the table texture
+
     # Output.
     images_per_scene: int = 1000
     image_format: str = "jpg"
@@ -111,6 +121,12 @@ class SynthOptions:
             raise InvalidSynthOptionError(f"images_per_scene must be at least 1, got {self.images_per_scene}")
         if self.style not in STYLES:
             raise InvalidSynthOptionError(f"style must be one of {STYLES}, got {self.style!r}")
+        if self.layout not in LAYOUTS:
+            raise InvalidSynthOptionError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
+        _check_between("table_elevation_deg", self.table_elevation_deg[0], 1.0, 90.0)
+        _check_between("table_elevation_deg", self.table_elevation_deg[1], 1.0, 90.0)
+        if self.table_tile_mm[0] <= 0:
+            raise InvalidSynthOptionError(f"table_tile_mm must be positive, got {self.table_tile_mm}")
         if self.image_format not in IMAGE_FORMATS:
             raise InvalidSynthOptionError(f"image_format must be one of {IMAGE_FORMATS}, got {self.image_format!r}")
         if self.motion_blur_px[0] < 1:
@@ -122,7 +138,7 @@ def _check_range(name: str, value: tuple[Any, ...]) -> None:
         raise InvalidSynthOptionError(f"{name} must be a (low, high) pair of finite numbers, got {value!r}")
     if value[0] > value[1]:
         raise InvalidSynthOptionError(f"{name} must have low <= high, got {value!r}")
-    if value[0] < 0 and name not in ("elevation_deg", "azimuth_deg", "inplane_deg"):
+    if value[0] < 0 and name not in ("elevation_deg", "azimuth_deg", "inplane_deg", "table_roll_deg"):
         raise InvalidSynthOptionError(f"{name} must not be negative, got {value!r}")
 
 

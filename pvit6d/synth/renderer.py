@@ -32,6 +32,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import pyrender
+import trimesh
 from OpenGL import GL
 from pyrender.shader_program import ShaderProgram, ShaderProgramCache
 
@@ -41,10 +42,10 @@ from pvit6d.synth.distractors import DistractorShape
 from pvit6d.synth.mesh_loading import ObjectModel
 from pvit6d.synth.render_result import BACKGROUND, RenderedScene, Silhouette
 from pvit6d.synth.scene_sampling import Light, SceneSpec
+from pvit6d.synth.table_shading import SPOT_INNER_CONE, SPOT_OUTER_CONE, shade_table, srgb_to_linear
 
 Z_NEAR_MM = 10.0
 Z_FAR_MM = 30_000.0
-SPOT_INNER_CONE, SPOT_OUTER_CONE = 0.25, 0.6  # radians: a soft-edged cone (the shifted style's spot lights)
 
 MAX_INSTANCES_PER_IMAGE = 254  # object k is drawn with alpha k + 1; 255 marks distractors
 DISTRACTOR_ALPHA = 255
@@ -98,12 +99,6 @@ class _ContextFreeProgramCache(ShaderProgramCache):
                 defines=defines,
             )
         return self._program_cache[key]
-
-
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    """sRGB values in [0, 1] -> linear (pyrender's shader applies the inverse 1/2.2 gamma)."""
-    c = np.asarray(c, dtype=np.float64)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
 def _pose(R: np.ndarray, t: np.ndarray, scale: np.ndarray | None = None) -> np.ndarray:
@@ -174,6 +169,11 @@ class SceneRenderer:
                 mesh = _make_mesh(model.vertices, model.normals, colours, model.render_faces, model.closed)
                 slots.append(self._scene.add(mesh, pose=np.eye(4)))
             self._object_nodes.append(slots)
+        self._hull_points: dict[int, np.ndarray] = {}  # per mesh: its convex hull's vertices (shadows)
+        for model, slots in zip(self._models, self._object_nodes, strict=True):
+            hull = _hull_vertices(model.vertices)
+            for node in slots:
+                self._hull_points[id(node.mesh)] = hull
         self._distractors = list(distractors)
         self._distractor_nodes = []
         for shape in self._distractors:
@@ -181,6 +181,7 @@ class SceneRenderer:
             colours = np.concatenate([grey, np.ones((len(grey), 1))], 1).astype(np.float32)
             mesh = _make_mesh(shape.vertices, shape.normals, colours, shape.faces, closed=False)
             self._distractor_nodes.append(self._scene.add(mesh, pose=np.eye(4)))
+            self._hull_points[id(mesh)] = _hull_vertices(shape.vertices)
 
     def close(self) -> None:
         """Release the OpenGL context."""
@@ -260,8 +261,16 @@ class SceneRenderer:
         GL.glFinish()
         return np.asarray(platform._buffer).reshape(self.height, self.width, 4)[::-1]
 
-    def render(self, spec: SceneSpec) -> RenderedScene:
-        """Colour pass (alpha = instance id), then one silhouette per object (see `Silhouette`)."""
+    def render(self, spec: SceneSpec, table_texture: np.ndarray | None = None) -> RenderedScene:
+        """Colour pass (alpha = instance id), then one silhouette per object (see `Silhouette`).
+
+        A table-top scene (spec.table set) also shows its support plane, textured with
+        `table_texture` (h, w, 3) uint8 and shadowed by the objects and distractors
+        (`table_shading`), wherever OpenGL drew nothing: the camera is above the plane and
+        everything rests on it, so the plane hides nothing and takes no part in the silhouettes.
+        """
+        if spec.table is not None and table_texture is None:
+            raise ValueError("a table-top scene needs a table texture (h, w, 3) uint8")
         if (spec.camera.width, spec.camera.height) != (self.width, self.height):
             raise ValueError(
                 f"scene camera is {spec.camera.width}x{spec.camera.height}, renderer is {self.width}x{self.height}"
@@ -276,6 +285,8 @@ class SceneRenderer:
             alpha = rgba[..., 3]
             instances = np.where((alpha > 0) & (alpha < DISTRACTOR_ALPHA), alpha.astype(np.int16) - 1, BACKGROUND)
             rgba[..., 3] = np.where(alpha > 0, 255, 0).astype(np.uint8)
+            if spec.table is not None:
+                self._draw_table(spec, table_texture, object_nodes + distractor_nodes, rgba)
             nodes = object_nodes + distractor_nodes
             footprints = [self._footprint(spec, n) for n in nodes]
             silhouettes = []
@@ -287,6 +298,19 @@ class SceneRenderer:
             for node in object_nodes + distractor_nodes:
                 node.mesh.is_visible = False
         return RenderedScene(rgba=rgba, instances=instances.astype(np.int16), silhouettes=tuple(silhouettes))
+
+    def _draw_table(
+        self, spec: SceneSpec, texture: np.ndarray, casters: list[pyrender.Node], rgba: np.ndarray
+    ) -> None:
+        """Fill the pixels of `rgba` where nothing was drawn with the shaded plane (alpha 255)."""
+        hulls = []
+        for node in casters:
+            T = self._scene.get_pose(node)
+            hulls.append(self._hull_points[id(node.mesh)] @ T[:3, :3].T + T[:3, 3])
+        table_rgb, covered = shade_table(spec.camera, spec.table, texture, spec.lights, spec.ambient, hulls)
+        empty = (rgba[..., 3] == 0) & covered
+        rgba[empty, :3] = table_rgb[empty]
+        rgba[empty, 3] = 255
 
     def _footprint(self, spec: SceneSpec, node: pyrender.Node) -> _Footprint:
         """Pixel bounds containing every pixel the node can cover, and its depth range (mm)."""
@@ -368,6 +392,11 @@ def _silhouette_from_mask(mask: np.ndarray, ox: int, oy: int, width: int, height
     ys = ys + oy
     in_image = int(np.count_nonzero((xs >= 0) & (xs < width) & (ys >= 0) & (ys < height)))
     return Silhouette(len(xs), in_image, (int(xs.min()), int(ys.min()), int(xs.max()), int(ys.max())))
+
+
+def _hull_vertices(vertices: np.ndarray) -> np.ndarray:
+    """The vertices (M, 3) of the convex hull of `vertices` (N, 3)."""
+    return np.asarray(trimesh.convex.convex_hull(np.asarray(vertices, dtype=np.float64)).vertices)
 
 
 def _frame_with_z(z: np.ndarray) -> np.ndarray:

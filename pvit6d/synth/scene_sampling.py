@@ -26,6 +26,7 @@ from pvit6d.synth.shifted_style import spot_light_poses
 MIN_CLEARANCE_MM = 20.0  # nearest surface of a bounding sphere in front of the camera
 PLACEMENT_TRIES = 30
 POINT_LIGHT_PROBABILITY = 0.25
+TABLE_TILES = 8  # a table-top scene's plane repeats its texture this many times along each side
 
 
 @dataclass(frozen=True)
@@ -66,6 +67,18 @@ class Light:
 
 
 @dataclass(frozen=True)
+class TablePlacement:
+    """The support plane in the camera frame: a square of side `size_mm` centred at t (3,) mm,
+    rotation R (3, 3) from the table frame (z = plane normal), texture repeated TABLE_TILES times
+    along each side, tinted by colour_factor (3,) (linear); shaded as a diffuse surface."""
+
+    R: np.ndarray
+    t: np.ndarray
+    size_mm: float
+    colour_factor: np.ndarray
+
+
+@dataclass(frozen=True)
 class SceneSpec:
     """Everything the renderer needs for one image."""
 
@@ -74,6 +87,7 @@ class SceneSpec:
     distractors: tuple[DistractorPlacement, ...]
     lights: tuple[Light, ...]
     ambient: np.ndarray  # (3,)
+    table: TablePlacement | None = None  # the support plane of a table-top scene
 
 
 def view_rotation(t: np.ndarray) -> np.ndarray:

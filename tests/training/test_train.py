@@ -205,9 +205,11 @@ def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
     for before, after in itertools.pairwise(stages):
         differing = {k for k in before if before[k] != after[k]}
         continued = {"out_dir", "init_checkpoint", "data_epoch_offset"}  # every stage changes these
-        # a stage may also change its schedule's length and how its crops are augmented, never the network,
-        # the data or the optimiser
-        assert continued <= differing <= continued | {"epochs", "max_minutes", "max_steps", "augment"}, differing
+        # a stage may also change its schedule's length and how its crops are augmented, and add training
+        # data (never drop any), never the network, the objects or the optimiser
+        allowed = continued | {"epochs", "max_minutes", "max_steps", "augment", "train_dirs"}
+        assert continued <= differing <= allowed, differing
+        assert set(before["train_dirs"]) <= set(after["train_dirs"])
         ran = before["epochs"]  # epochs the stage ran: all of them, or up to the one its max_steps cuts short
         if before["max_steps"]:
             ran = min(ran, math.ceil(before["max_steps"] / (before["epoch_size"] // before["batch_size"])))

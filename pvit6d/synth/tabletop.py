@@ -1,0 +1,246 @@
+"""Table-top scenes: objects resting in stable poses on a textured support plane, seen from above.
+
+The real LM-O images show objects standing on a table among other objects, lit from above and
+casting shadows, from a camera 10 to 75 degrees above the table with a small roll. This layout
+builds such scenes (`SynthOptions.layout = "tabletop"`); the floating layout of `scene_sampling`
+stays the default.
+
+Frames: the table frame has its origin on the plane, z along the plane's normal (up), in mm. The
+camera is placed in it by elevation, azimuth, distance and roll about a look-at point on the
+plane; everything is then expressed in the OpenCV camera frame, as in `scene_sampling`, so the
+renderer and the annotations need nothing new but the plane itself (`TablePlacement`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import trimesh
+
+from pvit6d.synth.camera_setup import CameraIntrinsics, jitter_camera
+from pvit6d.synth.options import SynthOptions
+from pvit6d.synth.scene_sampling import (
+    MIN_CLEARANCE_MM,
+    PLACEMENT_TRIES,
+    POINT_LIGHT_PROBABILITY,
+    TABLE_TILES,
+    DistractorPlacement,
+    Light,
+    ObjectPlacement,
+    SceneSpec,
+    TablePlacement,
+    _hsv_to_rgb,
+    _sample_spot_lights,
+)
+
+MAX_RESTING_POSES = 8
+MIN_RESTING_PROBABILITY = 0.02
+
+
+@dataclass(frozen=True, eq=False)
+class RestingPoses:
+    """The stable orientations of one model on a horizontal plane (table frame, z up).
+
+    rotations (K, 3, 3): model-to-table rotations; heights (K,) mm: how far the model origin lies
+    above the plane when the model rests on it; footprints (K,) mm: the largest horizontal
+    distance of the model's surface from its origin; probabilities (K,): how often each is drawn
+    (the quasi-static probability of landing in it, sums to 1).
+    """
+
+    rotations: np.ndarray
+    heights: np.ndarray
+    footprints: np.ndarray
+    probabilities: np.ndarray
+
+
+def resting_poses(vertices: np.ndarray) -> RestingPoses:
+    """Stable resting poses of the convex hull of `vertices` (N, 3) mm (trimesh's quasi-static
+    estimate), the most probable first, at most MAX_RESTING_POSES of probability >= 2 %."""
+    hull = trimesh.convex.convex_hull(np.asarray(vertices, dtype=np.float64))
+    transforms, probabilities = trimesh.poses.compute_stable_poses(hull, n_samples=1)
+    order = np.argsort(-np.asarray(probabilities), kind="stable")
+    keep = [i for i in order if probabilities[i] >= MIN_RESTING_PROBABILITY][:MAX_RESTING_POSES] or [order[0]]
+    rotations = np.stack([np.asarray(transforms[i])[:3, :3] for i in keep])
+    rested = np.einsum("kij,nj->kni", rotations, np.asarray(hull.vertices))
+    heights = -rested[:, :, 2].min(axis=1)
+    footprints = np.linalg.norm(rested[:, :, :2], axis=2).max(axis=1)
+    p = np.asarray(probabilities, dtype=np.float64)[keep]
+    return RestingPoses(rotations, heights, footprints, p / p.sum())
+
+
+def _rot_z(angle: float) -> np.ndarray:
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def table_camera(
+    elevation: float, azimuth: float, distance: float, roll: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Table-to-camera transform (R (3, 3), t (3,) mm) of an OpenCV camera `distance` mm from the
+    table origin, `elevation` radians above the plane at `azimuth`, looking at the origin with the
+    table's up direction up in the image, then rolled about its optical axis so that the table's up
+    direction appears turned by `roll` radians from image up towards image right (+x)."""
+    ce, se = math.cos(elevation), math.sin(elevation)
+    centre = distance * np.array([ce * math.cos(azimuth), ce * math.sin(azimuth), se])
+    z_c = -centre / distance
+    x_c = np.cross(z_c, [0.0, 0.0, 1.0])
+    x_c /= np.linalg.norm(x_c)
+    y_c = np.cross(z_c, x_c)
+    cr, sr = math.cos(roll), math.sin(roll)
+    R = np.stack([cr * x_c - sr * y_c, sr * x_c + cr * y_c, z_c])  # rows: camera axes in table coordinates
+    return R, -R @ centre
+
+
+def _table_point(camera: CameraIntrinsics, R: np.ndarray, t: np.ndarray, u: float, v: float) -> np.ndarray | None:
+    """Where the ray through pixel (u, v) meets the plane z = 0 (table frame), or None above the horizon."""
+    ray = R.T @ np.array([(u - camera.cx) / camera.fx, (v - camera.cy) / camera.fy, 1.0])
+    centre = -R.T @ t
+    if ray[2] > -1e-3:
+        return None
+    return centre - centre[2] / ray[2] * ray
+
+
+def sample_tabletop_scene(
+    rng: np.random.Generator,
+    resting: Sequence[RestingPoses],
+    radii: Sequence[float],
+    distractor_half_extents: np.ndarray,
+    options: SynthOptions,
+) -> SceneSpec:
+    """Draw one table-top scene.
+
+    resting: the resting poses of each model, in model order; radii: bounding radius (mm) of each
+    model; distractor_half_extents (M, 3): half the extents of each unit-size distractor primitive.
+    Objects sit in one of their resting poses, turned about the vertical, at table points seen
+    through random pixels (or around one point with `cluster_probability`), their footprints apart.
+    """
+    camera = jitter_camera(options.camera, rng, options.focal_jitter, options.principal_jitter_px)
+    elevation = math.radians(rng.uniform(*options.table_elevation_deg))
+    azimuth = rng.uniform(0.0, 2.0 * math.pi)
+    distance = rng.uniform(*options.distance_mm)
+    roll = math.radians(rng.uniform(*options.table_roll_deg))
+    R_ct, t_ct = table_camera(elevation, azimuth, distance, roll)
+
+    slots = len(radii) * options.max_instances_per_object
+    n_objects = min(int(rng.integers(options.objects_per_image[0], options.objects_per_image[1] + 1)), slots)
+    chosen = rng.choice(slots, size=n_objects, replace=False)
+    cluster = None
+    if rng.random() < options.cluster_probability:
+        cluster = _table_point(camera, R_ct, t_ct, rng.uniform(0.25, 0.75) * camera.width,
+                               rng.uniform(0.3, 0.8) * camera.height)
+    placed: list[tuple[np.ndarray, float]] = []  # table xy and footprint radius
+    objects: list[ObjectPlacement] = []
+    for slot_index in chosen:
+        model_index, slot = divmod(int(slot_index), options.max_instances_per_object)
+        poses = resting[model_index]
+        for _ in range(PLACEMENT_TRIES):
+            k = int(rng.choice(len(poses.probabilities), p=poses.probabilities))
+            if cluster is not None:
+                point = cluster + np.append(rng.normal(0.0, 0.35 * poses.footprints[k] + 60.0, 2), 0.0)
+            else:
+                point = _table_point(camera, R_ct, t_ct, rng.uniform(0, camera.width), rng.uniform(0, camera.height))
+            if point is None:
+                continue
+            xy, footprint = point[:2], float(poses.footprints[k])
+            if all(np.linalg.norm(xy - q) >= options.separation * (footprint + r) for q, r in placed):
+                R_to = _rot_z(rng.uniform(0.0, 2.0 * math.pi)) @ poses.rotations[k]
+                t = R_ct @ np.array([xy[0], xy[1], poses.heights[k]]) + t_ct
+                if t[2] >= float(radii[model_index]) + MIN_CLEARANCE_MM:
+                    break
+        else:
+            continue  # no room left for this object: the image gets one object fewer
+        placed.append((xy, footprint))
+        j = options.object_colour_jitter
+        objects.append(
+            ObjectPlacement(
+                model_index=model_index,
+                slot=slot,
+                R=R_ct @ R_to,
+                t=t,
+                colour_factor=rng.uniform(*options.object_brightness) * (1.0 + rng.uniform(-j, j, 3)),
+                metallic=float(rng.uniform(*options.metallic)),
+                roughness=float(rng.uniform(*options.roughness)),
+            )
+        )
+
+    distractors = _table_distractors(rng, camera, R_ct, t_ct, distractor_half_extents, options, placed)
+    depth = float(np.mean([o.t[2] for o in objects])) if objects else distance
+    lights = _sample_spot_lights(rng, options, depth) if options.style == "shifted" else _overhead_lights(
+        rng, options, R_ct, t_ct
+    )
+    ambient = rng.uniform(*options.ambient) * np.clip(1.0 + rng.uniform(-0.1, 0.1, 3), 0.0, None)
+    tile = rng.uniform(*options.table_tile_mm)
+    table = TablePlacement(
+        R=R_ct,
+        t=t_ct,
+        size_mm=TABLE_TILES * tile,
+        colour_factor=rng.uniform(0.6, 1.2) * (1.0 + rng.uniform(-0.1, 0.1, 3)),
+    )
+    return SceneSpec(camera, tuple(objects), distractors, lights, ambient, table)
+
+
+def _table_distractors(
+    rng: np.random.Generator,
+    camera: CameraIntrinsics,
+    R_ct: np.ndarray,
+    t_ct: np.ndarray,
+    half_extents: np.ndarray,
+    options: SynthOptions,
+    placed: list[tuple[np.ndarray, float]],
+) -> tuple[DistractorPlacement, ...]:
+    """Distractor primitives standing on the table (turned about the vertical), clear of the objects."""
+    count = min(int(rng.integers(options.distractors_per_image[0], options.distractors_per_image[1] + 1)),
+                len(half_extents))
+    s_lo, s_hi = options.distractor_size_mm
+    out = []
+    for pool_index in rng.choice(len(half_extents), size=count, replace=False):
+        size = math.exp(rng.uniform(math.log(max(s_lo, 1e-3)), math.log(max(s_hi, 1e-3))))
+        scale = size * rng.uniform(0.35, 1.0, 3)
+        half = np.asarray(half_extents[pool_index]) * scale
+        footprint = float(np.linalg.norm(half[:2]))
+        for _ in range(10):
+            point = _table_point(camera, R_ct, t_ct, rng.uniform(-0.1, 1.1) * camera.width,
+                                 rng.uniform(-0.1, 1.1) * camera.height)
+            if point is not None and all(np.linalg.norm(point[:2] - q) >= footprint + r for q, r in placed):
+                break
+        else:
+            continue
+        placed.append((point[:2], footprint))
+        R_tw = _rot_z(rng.uniform(0.0, 2.0 * math.pi))
+        out.append(
+            DistractorPlacement(
+                pool_index=int(pool_index),
+                R=R_ct @ R_tw,
+                t=R_ct @ np.array([point[0], point[1], half[2]]) + t_ct,
+                scale=scale,
+                colour=_hsv_to_rgb(rng.uniform(0.0, 1.0), rng.uniform(0.0, 1.0), rng.uniform(0.1, 1.0)),
+                metallic=float(rng.uniform(0.0, 0.8)),
+                roughness=float(rng.uniform(0.2, 1.0)),
+            )
+        )
+    return tuple(out)
+
+
+def _overhead_lights(
+    rng: np.random.Generator, options: SynthOptions, R_ct: np.ndarray, t_ct: np.ndarray
+) -> tuple[Light, ...]:
+    """Room lights from above the table: directional (30 to 90 degrees above the plane) or point
+    lights 0.5 to 2 m above it; colours as in the floating layout, converted to the camera frame."""
+    count = int(rng.integers(options.lights_per_image[0], options.lights_per_image[1] + 1))
+    lights = []
+    for _ in range(count):
+        colour = np.clip(1.0 + rng.uniform(-1, 1, 3) * options.light_colour_jitter, 0.05, None)
+        colour = colour / colour.max()
+        intensity = rng.uniform(*options.light_intensity) / math.sqrt(count)
+        if rng.random() < POINT_LIGHT_PROBABILITY:
+            position = np.array([rng.uniform(-1000, 1000), rng.uniform(-1000, 1000), rng.uniform(500, 2000)])
+            reach2 = float(position @ position)
+            lights.append(Light("point", R_ct @ position + t_ct, colour, intensity * reach2))
+        else:
+            el, az = math.radians(rng.uniform(30.0, 90.0)), rng.uniform(0.0, 2.0 * math.pi)
+            source = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
+            lights.append(Light("directional", R_ct @ -source, colour, intensity))
+    return tuple(lights)
