@@ -262,6 +262,9 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> None:
                         help="tabletop: camera roll about its optical axis")
     parser.add_argument("--table-tile-mm", type=float, default=d.table_tile_mm, **pair,
                         help="tabletop: side of one repeat of the table texture")
+    parser.add_argument("--table-upright", type=float, default=d.table_upright,
+                        help="tabletop: share of objects standing upright (model +z up) instead of in a "
+                             f"stable pose of their convex hull (default {d.table_upright})")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR/<split>")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -296,6 +299,7 @@ def run_synth(args: argparse.Namespace) -> int:
         "table_elevation_deg": tuple(args.table_elevation_deg),
         "table_roll_deg": tuple(args.table_roll_deg),
         "table_tile_mm": tuple(args.table_tile_mm),
+        "table_upright": args.table_upright,
         "overwrite": args.overwrite,
     }
     if args.camera is not None:

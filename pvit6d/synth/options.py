@@ -78,6 +78,7 @@ class SynthOptions:
     table_elevation_deg: tuple[float, float] = (10.0, 80.0)  # camera above the table plane
     table_roll_deg: tuple[float, float] = (-30.0, 30.0)  # camera roll about its optical axis
     table_tile_mm: tuple[float, float] = (250.0, 1000.0)  # side of one repeat of the table texture
+    table_upright: float = 0.0  # share of objects standing on their own base (model +z up), not dropped
 
     # Output.
     images_per_scene: int = 1000
@@ -125,6 +126,7 @@ class SynthOptions:
             raise InvalidSynthOptionError(f"layout must be one of {LAYOUTS}, got {self.layout!r}")
         _check_between("table_elevation_deg", self.table_elevation_deg[0], 1.0, 90.0)
         _check_between("table_elevation_deg", self.table_elevation_deg[1], 1.0, 90.0)
+        _check_between("table_upright", self.table_upright, 0.0, 1.0)
         if self.table_tile_mm[0] <= 0:
             raise InvalidSynthOptionError(f"table_tile_mm must be positive, got {self.table_tile_mm}")
         if self.image_format not in IMAGE_FORMATS:

@@ -47,7 +47,9 @@ class RestingPoses:
     rotations (K, 3, 3): model-to-table rotations; heights (K,) mm: how far the model origin lies
     above the plane when the model rests on it; footprints (K,) mm: the largest horizontal
     distance of the model's surface from its origin; probabilities (K,): how often each is drawn
-    (the quasi-static probability of landing in it, sums to 1).
+    (the quasi-static probability of landing in it, sums to 1). The last pose is the model's own
+    upright one (identity rotation: its +z up, as BOP models of standing objects are built), with
+    probability 0: drawn only by `SynthOptions.table_upright`.
     """
 
     rotations: np.ndarray
@@ -63,12 +65,12 @@ def resting_poses(vertices: np.ndarray) -> RestingPoses:
     transforms, probabilities = trimesh.poses.compute_stable_poses(hull, n_samples=1)
     order = np.argsort(-np.asarray(probabilities), kind="stable")
     keep = [i for i in order if probabilities[i] >= MIN_RESTING_PROBABILITY][:MAX_RESTING_POSES] or [order[0]]
-    rotations = np.stack([np.asarray(transforms[i])[:3, :3] for i in keep])
+    rotations = np.stack([np.asarray(transforms[i])[:3, :3] for i in keep] + [np.eye(3)])
     rested = np.einsum("kij,nj->kni", rotations, np.asarray(hull.vertices))
     heights = -rested[:, :, 2].min(axis=1)
     footprints = np.linalg.norm(rested[:, :, :2], axis=2).max(axis=1)
     p = np.asarray(probabilities, dtype=np.float64)[keep]
-    return RestingPoses(rotations, heights, footprints, p / p.sum())
+    return RestingPoses(rotations, heights, footprints, np.append(p / p.sum(), 0.0))
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -114,7 +116,8 @@ def sample_tabletop_scene(
 
     resting: the resting poses of each model, in model order; radii: bounding radius (mm) of each
     model; distractor_half_extents (M, 3): half the extents of each unit-size distractor primitive.
-    Objects sit in one of their resting poses, turned about the vertical, at table points seen
+    Objects sit in one of their resting poses (upright with probability `table_upright`), turned about
+    the vertical, at table points seen
     through random pixels (or around one point with `cluster_probability`), their footprints apart.
     """
     camera = jitter_camera(options.camera, rng, options.focal_jitter, options.principal_jitter_px)
@@ -137,7 +140,10 @@ def sample_tabletop_scene(
         model_index, slot = divmod(int(slot_index), options.max_instances_per_object)
         poses = resting[model_index]
         for _ in range(PLACEMENT_TRIES):
-            k = int(rng.choice(len(poses.probabilities), p=poses.probabilities))
+            if rng.random() < options.table_upright:
+                k = len(poses.probabilities) - 1
+            else:
+                k = int(rng.choice(len(poses.probabilities), p=poses.probabilities))
             if cluster is not None:
                 point = cluster + np.append(rng.normal(0.0, 0.35 * poses.footprints[k] + 60.0, 2), 0.0)
             else:

@@ -20,7 +20,9 @@ BOX = trimesh.creation.box(extents=(100.0, 60.0, 20.0))
 def test_resting_poses_of_a_box_lie_flat_on_its_faces() -> None:
     poses = resting_poses(np.asarray(BOX.vertices))
     assert poses.probabilities.sum() == pytest.approx(1.0)
-    assert np.all(np.diff(poses.probabilities) <= 1e-12)  # most probable first
+    assert np.all(np.diff(poses.probabilities) <= 1e-12)  # most probable first, the upright pose last
+    np.testing.assert_array_equal(poses.rotations[-1], np.eye(3))
+    assert poses.probabilities[-1] == 0.0 and poses.heights[-1] == pytest.approx(10.0)
     for R in poses.rotations:
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-9)
         assert np.linalg.det(R) == pytest.approx(1.0)
@@ -77,6 +79,15 @@ def test_objects_and_distractors_stand_on_the_plane_below_the_camera(seed: int) 
             assert light.vector @ normal < 0
 
 
+def test_upright_objects_keep_their_model_z_along_the_table_normal() -> None:
+    for seed in range(5):
+        spec, _ = _scene(seed, table_upright=1.0)
+        for obj in spec.objects:
+            np.testing.assert_allclose(obj.R[:, 2], spec.table.R[:, 2], atol=1e-9)
+        mixed, _ = _scene(seed, table_upright=0.0)
+        assert len(mixed.objects) >= 1
+
+
 def test_camera_elevation_and_roll_follow_the_options() -> None:
     for seed in range(10):
         spec, _ = _scene(seed, table_elevation_deg=(40.0, 50.0), table_roll_deg=(-5.0, 5.0))
@@ -91,6 +102,8 @@ def test_bad_layout_options_are_refused() -> None:
         make_options(layout="stacked")
     with pytest.raises(InvalidSynthOptionError, match="table_elevation_deg"):
         make_options(table_elevation_deg=(-10.0, 40.0))
+    with pytest.raises(InvalidSynthOptionError, match="table_upright"):
+        make_options(table_upright=1.5)
     with pytest.raises(InvalidSynthOptionError, match="table_tile_mm"):
         make_options(table_tile_mm=(0.0, 100.0))
 
