@@ -169,11 +169,7 @@ class SceneRenderer:
                 mesh = _make_mesh(model.vertices, model.normals, colours, model.render_faces, model.closed)
                 slots.append(self._scene.add(mesh, pose=np.eye(4)))
             self._object_nodes.append(slots)
-        self._hull_points: dict[int, np.ndarray] = {}  # per mesh: its convex hull's vertices (shadows)
-        for model, slots in zip(self._models, self._object_nodes, strict=True):
-            hull = _hull_vertices(model.vertices)
-            for node in slots:
-                self._hull_points[id(node.mesh)] = hull
+        self._hull_points: dict[int, np.ndarray] = {}  # per mesh, once it first casts a shadow: its hull's vertices
         self._distractors = list(distractors)
         self._distractor_nodes = []
         for shape in self._distractors:
@@ -181,7 +177,6 @@ class SceneRenderer:
             colours = np.concatenate([grey, np.ones((len(grey), 1))], 1).astype(np.float32)
             mesh = _make_mesh(shape.vertices, shape.normals, colours, shape.faces, closed=False)
             self._distractor_nodes.append(self._scene.add(mesh, pose=np.eye(4)))
-            self._hull_points[id(mesh)] = _hull_vertices(shape.vertices)
 
     def close(self) -> None:
         """Release the OpenGL context."""
@@ -305,8 +300,11 @@ class SceneRenderer:
         """Fill the pixels of `rgba` where nothing was drawn with the shaded plane (alpha 255)."""
         hulls = []
         for node in casters:
+            key = id(node.mesh)
+            if key not in self._hull_points:
+                self._hull_points[key] = _hull_vertices(node.mesh.primitives[0].positions)
             T = self._scene.get_pose(node)
-            hulls.append(self._hull_points[id(node.mesh)] @ T[:3, :3].T + T[:3, 3])
+            hulls.append(self._hull_points[key] @ T[:3, :3].T + T[:3, 3])
         table_rgb, covered = shade_table(spec.camera, spec.table, texture, spec.lights, spec.ambient, hulls)
         empty = (rgba[..., 3] == 0) & covered
         rgba[empty, :3] = table_rgb[empty]

@@ -258,19 +258,7 @@ def sample_scene(
         else:
             continue  # no room left for this object: the image gets one object fewer
         placed.append((t, radius))
-        j = options.object_colour_jitter
-        factor = rng.uniform(*options.object_brightness) * (1.0 + rng.uniform(-j, j, 3))
-        objects.append(
-            ObjectPlacement(
-                model_index=model_index,
-                slot=slot,
-                R=R,
-                t=t,
-                colour_factor=factor,
-                metallic=float(rng.uniform(*options.metallic)),
-                roughness=float(rng.uniform(*options.roughness)),
-            )
-        )
+        objects.append(ObjectPlacement(model_index, slot, R, t, *_object_look(rng, options)))
 
     distractors = _sample_distractors(rng, camera, distractor_radii, options, placed)
     depth = float(np.mean([t[2] for t, _ in placed])) if placed else float(np.mean(options.distance_mm))
@@ -292,11 +280,9 @@ def _sample_distractors(
     if count == 0:
         return ()
     d_lo, d_hi = options.distance_mm
-    s_lo, s_hi = options.distractor_size_mm
     out = []
     for pool_index in rng.choice(len(pool_radii), size=count, replace=False):
-        size = math.exp(rng.uniform(math.log(max(s_lo, 1e-3)), math.log(max(s_hi, 1e-3))))
-        scale = size * rng.uniform(0.35, 1.0, 3)
+        scale = _distractor_scale(rng, options)
         radius = float(pool_radii[pool_index] * np.max(scale))
         for _ in range(10):
             distance = max(rng.uniform(0.7 * d_lo, 1.4 * d_hi), radius + MIN_CLEARANCE_MM)
@@ -322,6 +308,20 @@ def _sample_distractors(
             )
         )
     return tuple(out)
+
+
+def _object_look(rng: np.random.Generator, options: SynthOptions) -> tuple[np.ndarray, float, float]:
+    """An object's material perturbation: colour factor (3,), metallic, roughness."""
+    j = options.object_colour_jitter
+    factor = rng.uniform(*options.object_brightness) * (1.0 + rng.uniform(-j, j, 3))
+    return factor, float(rng.uniform(*options.metallic)), float(rng.uniform(*options.roughness))
+
+
+def _distractor_scale(rng: np.random.Generator, options: SynthOptions) -> np.ndarray:
+    """Per-axis scale (3,) mm of a unit distractor primitive: a log-uniform size, each axis 0.35 to 1 of it."""
+    s_lo, s_hi = options.distractor_size_mm
+    size = math.exp(rng.uniform(math.log(max(s_lo, 1e-3)), math.log(max(s_hi, 1e-3))))
+    return size * rng.uniform(0.35, 1.0, 3)
 
 
 def _hsv_to_rgb(h: float, s: float, v: float) -> np.ndarray:

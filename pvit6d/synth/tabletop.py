@@ -32,7 +32,9 @@ from pvit6d.synth.scene_sampling import (
     ObjectPlacement,
     SceneSpec,
     TablePlacement,
+    _distractor_scale,
     _hsv_to_rgb,
+    _object_look,
     _sample_spot_lights,
 )
 
@@ -159,18 +161,7 @@ def sample_tabletop_scene(
         else:
             continue  # no room left for this object: the image gets one object fewer
         placed.append((xy, footprint))
-        j = options.object_colour_jitter
-        objects.append(
-            ObjectPlacement(
-                model_index=model_index,
-                slot=slot,
-                R=R_ct @ R_to,
-                t=t,
-                colour_factor=rng.uniform(*options.object_brightness) * (1.0 + rng.uniform(-j, j, 3)),
-                metallic=float(rng.uniform(*options.metallic)),
-                roughness=float(rng.uniform(*options.roughness)),
-            )
-        )
+        objects.append(ObjectPlacement(model_index, slot, R_ct @ R_to, t, *_object_look(rng, options)))
 
     distractors = _table_distractors(rng, camera, R_ct, t_ct, distractor_half_extents, options, placed)
     depth = float(np.mean([o.t[2] for o in objects])) if objects else distance
@@ -200,11 +191,9 @@ def _table_distractors(
     """Distractor primitives standing on the table (turned about the vertical), clear of the objects."""
     count = min(int(rng.integers(options.distractors_per_image[0], options.distractors_per_image[1] + 1)),
                 len(half_extents))
-    s_lo, s_hi = options.distractor_size_mm
     out = []
     for pool_index in rng.choice(len(half_extents), size=count, replace=False):
-        size = math.exp(rng.uniform(math.log(max(s_lo, 1e-3)), math.log(max(s_hi, 1e-3))))
-        scale = size * rng.uniform(0.35, 1.0, 3)
+        scale = _distractor_scale(rng, options)
         half = np.asarray(half_extents[pool_index]) * scale
         footprint = float(np.linalg.norm(half[:2]))
         for _ in range(10):
