@@ -1,7 +1,7 @@
 """Table-top scenes: objects resting in stable poses on a textured support plane, seen from above.
 
 The real LM-O images show objects standing on a table among other objects, lit from above and
-casting shadows, from a camera 10 to 75 degrees above the table with a small roll. This layout
+casting shadows, from a camera 12 to 73 degrees above the table (5th to 95th percentile) with a small roll. This layout
 builds such scenes (`SynthOptions.layout = "tabletop"`); the floating layout of `scene_sampling`
 stays the default.
 
@@ -119,8 +119,8 @@ def sample_tabletop_scene(
     resting: the resting poses of each model, in model order; radii: bounding radius (mm) of each
     model; distractor_half_extents (M, 3): half the extents of each unit-size distractor primitive.
     Objects sit in one of their resting poses (upright with probability `table_upright`), turned about
-    the vertical, at table points seen
-    through random pixels (or around one point with `cluster_probability`), their footprints apart.
+    the vertical, at table points seen through random pixels (or around one point with
+    `cluster_probability`), their footprints apart.
     """
     camera = jitter_camera(options.camera, rng, options.focal_jitter, options.principal_jitter_px)
     elevation = math.radians(rng.uniform(*options.table_elevation_deg))
