@@ -126,6 +126,19 @@ def _make_mesh(
     return pyrender.Mesh([primitive], is_visible=False)
 
 
+class _LightOrderScene(pyrender.Scene):
+    """A pyrender Scene whose light nodes come in the order of their names.
+
+    pyrender keeps light nodes in sets, so the shader summed the lights in an order set by memory
+    addresses: the same scene rendered in another process could differ by one grey level in
+    some pixels. `SceneRenderer` names each light by its index in the scene's light list.
+    """
+
+    @property
+    def light_nodes(self) -> list[pyrender.Node]:  # pyrender: a set; iterated to bind the lights
+        return sorted(super().light_nodes, key=lambda n: n.name)
+
+
 class SceneRenderer:
     """Renders `SceneSpec`s of a fixed set of models and distractor shapes at a fixed image size."""
 
@@ -155,7 +168,7 @@ class SceneRenderer:
         # Draw visible meshes nearest first, so the depth test rejects hidden fragments before
         # shading (pyrender draws opaque meshes farthest first, the most overdraw).
         self._renderer._renderer._sorted_mesh_nodes = _visible_nodes_front_to_back
-        self._scene = pyrender.Scene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
+        self._scene = _LightOrderScene(bg_color=[0.0, 0.0, 0.0, 0.0], ambient_light=[0.0, 0.0, 0.0])
         self._camera = pyrender.IntrinsicsCamera(fx=1.0, fy=1.0, cx=0.0, cy=0.0, znear=Z_NEAR_MM, zfar=Z_FAR_MM)
         self._scene.add(self._camera, pose=opencv_to_opengl_camera_pose(np.eye(4)))
         self._models = list(models)
@@ -218,13 +231,13 @@ class SceneRenderer:
     def _add_lights(self, lights: Sequence[Light], ambient: np.ndarray) -> list[pyrender.Node]:
         self._scene.ambient_light = np.asarray(ambient, dtype=np.float64)
         nodes = []
-        for light in lights:
+        for index, light in enumerate(lights):
             if light.kind == "directional":
                 # A pyrender directional light shines along its node's -z axis.
                 pose = np.eye(4)
                 pose[:3, :3] = _frame_with_z(-np.asarray(light.vector))
                 light_object = pyrender.DirectionalLight(color=light.colour, intensity=light.intensity)
-                node = self._scene.add(light_object, pose=pose)
+                node = self._scene.add(light_object, name=f"light{index:03d}", pose=pose)
             elif light.kind == "spot":
                 # A pyrender spot light also shines along its node's -z axis, from the node's origin.
                 pose = np.eye(4)
@@ -232,12 +245,12 @@ class SceneRenderer:
                 pose[:3, 3] = light.vector
                 light_object = pyrender.SpotLight(color=light.colour, intensity=light.intensity,
                                                   innerConeAngle=SPOT_INNER_CONE, outerConeAngle=SPOT_OUTER_CONE)
-                node = self._scene.add(light_object, pose=pose)
+                node = self._scene.add(light_object, name=f"light{index:03d}", pose=pose)
             else:
                 pose = np.eye(4)
                 pose[:3, 3] = light.vector
                 light_object = pyrender.PointLight(color=light.colour, intensity=light.intensity)
-                node = self._scene.add(light_object, pose=pose)
+                node = self._scene.add(light_object, name=f"light{index:03d}", pose=pose)
             nodes.append(node)
         return nodes
 
