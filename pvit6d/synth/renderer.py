@@ -232,26 +232,22 @@ class SceneRenderer:
         self._scene.ambient_light = np.asarray(ambient, dtype=np.float64)
         nodes = []
         for index, light in enumerate(lights):
+            pose = np.eye(4)
             if light.kind == "directional":
                 # A pyrender directional light shines along its node's -z axis.
-                pose = np.eye(4)
                 pose[:3, :3] = _frame_with_z(-np.asarray(light.vector))
                 light_object = pyrender.DirectionalLight(color=light.colour, intensity=light.intensity)
-                node = self._scene.add(light_object, name=f"light{index:03d}", pose=pose)
             elif light.kind == "spot":
                 # A pyrender spot light also shines along its node's -z axis, from the node's origin.
-                pose = np.eye(4)
                 pose[:3, :3] = _frame_with_z(-np.asarray(light.direction))
                 pose[:3, 3] = light.vector
                 light_object = pyrender.SpotLight(color=light.colour, intensity=light.intensity,
                                                   innerConeAngle=SPOT_INNER_CONE, outerConeAngle=SPOT_OUTER_CONE)
-                node = self._scene.add(light_object, name=f"light{index:03d}", pose=pose)
             else:
-                pose = np.eye(4)
                 pose[:3, 3] = light.vector
                 light_object = pyrender.PointLight(color=light.colour, intensity=light.intensity)
-                node = self._scene.add(light_object, name=f"light{index:03d}", pose=pose)
-            nodes.append(node)
+            # named by index, which _LightOrderScene sorts by (zero-padded: the string order is the index order)
+            nodes.append(self._scene.add(light_object, name=f"light{index:03d}", pose=pose))
         return nodes
 
     # -- rendering ------------------------------------------------------------------------------
