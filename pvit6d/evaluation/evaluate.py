@@ -120,7 +120,8 @@ def confidence_points(report: Report, rows: Sequence[dict[str, Any]], scenes: di
 def error_breakdown(report: Report, rows: Sequence[dict[str, Any]], scenes: dict[int, Any],
                     registry: ObjectRegistry) -> dict[str, Any]:
     """`error_breakdown.summarize` of every target's assigned estimate against its GT instance."""
-    errors = [pose_errors(registry[r.obj_id], est["R"], est["t"], gt.R, gt.t)
+    errors = [pose_errors(registry[r.obj_id], est["R"], est["t"], gt.R, gt.t,
+                          scenes[r.scene_id].gt_info[r.im_id][r.gt_index].visib_fract)
               for r, est, gt in matched_estimates(report, rows, scenes)]
     return summarize(errors, {o.obj_id: o.n_targets for o in report.per_object.values()})
 

@@ -89,6 +89,20 @@ def test_flips_count_past_90_degrees_after_the_symmetries(plain, symmetric):
     assert s["all"]["flipped_pct"] == 37.5 and "flipped" in format_breakdown(s)
 
 
+def test_the_depth_bias_is_signed_and_split_by_visible_fraction(plain):
+    cases = [(0.3, +0.10), (0.4, +0.06), (0.7, -0.02), (0.95, 0.0), (1.0, +0.01), (0.9, -0.01)]  # (visib, dz/z)
+    errors = [pose_errors(plain, np.eye(3), T_GT * [1, 1, 1 + dz], np.eye(3), T_GT, visib) for visib, dz in cases]
+    assert errors[0].depth_rel == pytest.approx(0.10) and errors[2].depth_rel == pytest.approx(-0.02)
+    s = summarize(errors, {1: 6})
+    low, mid, high = s["all"]["depth_bias_by_visib"]
+    assert (low["n"], mid["n"], high["n"]) == (2, 1, 3)  # 0.9 opens the last band, which holds 1.0
+    assert low["median_depth_rel"] == pytest.approx(0.08) and mid["median_depth_rel"] == pytest.approx(-0.02)
+    assert high["median_depth_rel"] == pytest.approx(0.0)
+    assert "+8.00%" in format_breakdown(s)
+    unknown = summarize([pose_errors(plain, np.eye(3), T_GT, np.eye(3), T_GT)], {1: 1})
+    assert "depth_bias_by_visib" not in unknown["all"]  # only where every target's visible fraction is known
+
+
 def test_an_object_without_an_estimate_has_no_medians(plain):
     s = summarize([], {1: 2})
     assert s["per_object"]["1"]["n_with_estimate"] == 0 and s["per_object"]["1"]["median_depth_d"] is None
