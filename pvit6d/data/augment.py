@@ -38,9 +38,11 @@ class AugmentConfig:
     downscale_min: float = 0.5
     occluder_prob: float = 0.0  # 1-2 patches cut from elsewhere in the same image pasted over the crop
     occluder_max_frac: float = 0.5  # of the crop side
+    edge_occluder_prob: float = 0.0  # an occluder pressed against one side of the object, its box cut to match
+    edge_occluder_max_cut: float = 0.55  # of the box's extent along the cut axis
 
     def __post_init__(self) -> None:
-        for name in ("sharpen_prob", "downscale_prob", "occluder_prob"):
+        for name in ("sharpen_prob", "downscale_prob", "occluder_prob", "edge_occluder_prob"):
             if not 0.0 <= getattr(self, name) <= 1.0:
                 raise ValueError(f"augment.{name} is {getattr(self, name)}: a probability in [0, 1] was expected")
         if self.gamma < 0:
@@ -49,6 +51,11 @@ class AugmentConfig:
             raise ValueError(
                 f"augment.downscale_min is {self.downscale_min}, augment.occluder_max_frac {self.occluder_max_frac}: "
                 "fractions of the crop side in (0, 1] and [0.15, 1] were expected"
+            )
+        if not 0.15 <= self.edge_occluder_max_cut <= 0.8:
+            raise ValueError(
+                f"augment.edge_occluder_max_cut is {self.edge_occluder_max_cut}: a fraction of the box in [0.15, 0.8] "
+                "was expected"
             )
 
 
@@ -144,3 +151,81 @@ def paste_occluders(crop: np.ndarray, image: np.ndarray, cfg: AugmentConfig, rng
         region = out[y0:y0 + ph, x0:x0 + pw]
         region[mask] = patch[mask]
     return out
+
+
+def occlude_box_edge(
+    image: np.ndarray, bbox: np.ndarray, others: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
+    """Occlusion as a detector sees it: an elliptical occluder pressed against one side of the object's visible
+    box (x, y, w, h) in the full image (H, W, 3), and the box cut back to the part left uncovered.
+
+    `paste_occluders` covers part of a crop whose box stays the full object's; a real occluder also shrinks the
+    visible box, and the depth, read from the box's size, must then come from what is left. The occluder's
+    texture is another object's box (`others`, (N, 4) visible boxes in the same image) or, without one, a
+    random stretch of the image away from the target. Returns the image (a copy when changed) and the cut box;
+    the box assumes the object fills it along the uncut axis (the same slack a detector's box has).
+    """
+    if cfg.edge_occluder_prob <= 0 or rng.random() >= cfg.edge_occluder_prob:  # off: no draw
+        return image, bbox
+    H, W = image.shape[:2]
+    axis, from_high = int(rng.integers(2)), bool(rng.integers(2))  # axis 0 cuts x, 1 cuts y
+    lo, length = float(bbox[axis]), float(bbox[2 + axis])
+    o_lo, o_len = float(bbox[1 - axis]), float(bbox[3 - axis])
+    depth = rng.uniform(0.15, cfg.edge_occluder_max_cut) * length  # how far the occluder reaches in, mid-edge
+    r_a = rng.uniform(0.5, 1.2) * length  # semi-axes: along the cut axis, and across it
+    r_o = rng.uniform(0.8, 1.6) * o_len
+    c_o = o_lo + o_len * (0.5 + rng.uniform(-0.25, 0.25))
+    c_a = lo + depth - r_a if not from_high else lo + length - depth + r_a
+    # the uncovered part starts where the ellipse reaches least far in over the box's span across the axis
+    q = max(abs(o_lo - c_o), abs(o_lo + o_len - c_o))
+    reach = r_a * np.sqrt(max(0.0, 1.0 - (q / r_o) ** 2))
+    cut = (c_a + reach - lo) if not from_high else (lo + length - (c_a - reach))
+    cut = float(np.clip(cut, 0.0, depth))
+    box = np.asarray(bbox, np.float64).copy()
+    if not from_high:
+        box[axis] += cut
+    box[2 + axis] -= cut
+
+    centre = np.empty(2)
+    centre[axis], centre[1 - axis] = c_a, c_o
+    radii = np.empty(2)
+    radii[axis], radii[1 - axis] = r_a, r_o
+    x0, y0 = np.floor(centre - radii).astype(int).clip(0, [W, H])
+    x1, y1 = np.ceil(centre + radii).astype(int).clip(0, [W, H])
+    if x1 - x0 < 2 or y1 - y0 < 2:
+        return image, bbox
+    yy, xx = np.mgrid[y0:y1, x0:x1].astype(np.float32) + 0.5
+    inside = ((xx - centre[0]) / radii[0]) ** 2 + ((yy - centre[1]) / radii[1]) ** 2 <= 1.0
+    alpha = cv2.GaussianBlur(inside.astype(np.float32), (3, 3), 0)[..., None]  # an anti-aliased rim
+    alpha[inside] = 1.0  # the rim falls outside the ellipse, so the pixels counted as covered stay covered
+    source = _occluder_source(image, bbox, others, (x1 - x0, y1 - y0), rng)
+    out = image.copy()
+    region = out[y0:y1, x0:x1].astype(np.float32)
+    out[y0:y1, x0:x1] = (region * (1 - alpha) + source.astype(np.float32) * alpha + 0.5).astype(np.uint8)
+    return out, box
+
+
+def _occluder_source(
+    image: np.ndarray, bbox: np.ndarray, others: np.ndarray, size: tuple[int, int], rng: np.random.Generator
+) -> np.ndarray:
+    """A texture of `size` (w, h) px: another object's box from `others` when there is one (70 %), else a random
+    region of the image overlapping the target's box by less than a third of its own area."""
+    H, W = image.shape[:2]
+    others = np.asarray(others, np.float64).reshape(-1, 4)
+    if len(others) and rng.random() < 0.7:
+        x, y, w, h = others[int(rng.integers(len(others)))]
+    else:
+        for _ in range(6):
+            w = min(W, size[0] * rng.uniform(0.5, 2.0))
+            h = min(H, size[1] * rng.uniform(0.5, 2.0))
+            x, y = rng.uniform(0, W - w), rng.uniform(0, H - h)
+            ix = max(0.0, min(x + w, bbox[0] + bbox[2]) - max(x, bbox[0]))
+            iy = max(0.0, min(y + h, bbox[1] + bbox[3]) - max(y, bbox[1]))
+            if ix * iy < w * h / 3:
+                break
+    xa, ya = int(np.clip(x, 0, W - 2)), int(np.clip(y, 0, H - 2))
+    xb, yb = int(np.clip(np.ceil(x + w), xa + 2, W)), int(np.clip(np.ceil(y + h), ya + 2, H))
+    patch = np.ascontiguousarray(image[ya:yb, xa:xb])
+    if rng.random() < 0.5:
+        patch = np.ascontiguousarray(patch[:, ::-1])
+    return cv2.resize(patch, size, interpolation=cv2.INTER_LINEAR)

@@ -1,9 +1,10 @@
 """RoI training samples from BOP scenes (torch Dataset).
 
-Each sample is one annotated object instance: its (jittered) visible box is turned into a square
-crop exactly as at inference (geometry/roi.py), colour-augmented, and paired with its targets:
-the allocentric rotation, the translation codes (SITP offsets + depth code) and the crop geometry
-needed to decode predictions. A fraction of samples are denoising false positives (the paper's
+Each sample is one annotated object instance: its visible box (cut back where an edge occluder is
+pasted over the object, then jittered) is turned into a square crop exactly as at inference
+(geometry/roi.py), colour-augmented, and paired with its targets: the allocentric rotation, the
+translation codes (SITP offsets + depth code) and the crop geometry needed to decode predictions.
+A fraction of samples are denoising false positives (the paper's
 trick for a meaningful confidence): the crop is given a wrong class, or shows background with no
 object; their target confidence is 0 and they carry no pose loss.
 
@@ -29,6 +30,7 @@ from pvit6d.data.augment import (
     color_augment,
     downscale,
     jitter_box,
+    occlude_box_edge,
     paste_occluders,
 )
 from pvit6d.data.bop import BopScene, load_scene, scene_ids
@@ -146,6 +148,10 @@ class RoiDataset(Dataset):
                 obj_index = int(rng.integers(len(self.objects)))
         elif kind < cfg.fp_background + cfg.fp_wrong_class and len(self.objects) > 1:
             obj_index = int((true_index + rng.integers(1, len(self.objects))) % len(self.objects))
+        if cfg.augment and cfg.aug.edge_occluder_prob > 0 and target_index != BACKGROUND:
+            others = [i.bbox_visib for g, i in enumerate(scene.gt_info[inst.im_id])
+                      if g != inst.gt_index and i.visib_fract >= cfg.min_visib_fract and min(i.bbox_visib[2:]) >= 8]
+            image, bbox = occlude_box_edge(image, bbox, np.asarray(others, np.float64), cfg.aug, rng)
         if cfg.augment:
             bbox = jitter_box(bbox, cfg.aug, rng)
         center, side = roi_from_bbox(bbox, cfg.roi_scale)

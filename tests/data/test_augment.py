@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 import pytest
 
-from pvit6d.data.augment import AugmentConfig, color_augment, downscale, paste_occluders
+from pvit6d.data.augment import AugmentConfig, color_augment, downscale, occlude_box_edge, paste_occluders
 from pvit6d.data.dataset import RoiDataset, SampleConfig
 from pvit6d.objects import ObjectRegistry
 from tests.data.synthetic_bop import write_dataset
@@ -34,6 +34,9 @@ def test_the_added_steps_draw_nothing_and_change_nothing_while_off() -> None:
     before = _state(rng)
     assert downscale(crop, AugmentConfig(), rng) is crop
     assert paste_occluders(crop, image, AugmentConfig(), rng) is crop
+    bbox = np.array([10.0, 20.0, 30.0, 40.0])
+    out, box = occlude_box_edge(image, bbox, np.zeros((0, 4)), AugmentConfig(), rng)
+    assert out is image and box is bbox
     assert _state(rng) == before  # a run configured before these fields existed draws the same numbers
     # with gamma and sharpening off, the colour step draws as many numbers as with the fields left out
     a, b = np.random.default_rng(5), np.random.default_rng(5)
@@ -82,7 +85,8 @@ def test_sharpening_overshoots_at_an_edge() -> None:
 @pytest.mark.parametrize(
     ("field", "value"),
     [("occluder_prob", 1.5), ("sharpen_prob", -0.1), ("downscale_prob", 2.0), ("gamma", -0.2),
-     ("downscale_min", 0.0), ("occluder_max_frac", 1.2)],
+     ("downscale_min", 0.0), ("occluder_max_frac", 1.2), ("edge_occluder_prob", 1.1),
+     ("edge_occluder_max_cut", 0.9)],
 )
 def test_out_of_range_values_are_refused_with_the_field_named(field: str, value: float) -> None:
     with pytest.raises(ValueError, match=field):
@@ -102,3 +106,48 @@ def test_the_dataset_pastes_occluders_from_its_own_image_deterministically(tmp_p
     a, b, again = plain[0]["image"], occluded[0]["image"], occluded[0]["image"]
     assert not np.array_equal(a.numpy(), b.numpy()) and np.array_equal(b.numpy(), again.numpy())
     assert np.array_equal(plain[0]["gamma"].numpy(), occluded[0]["gamma"].numpy())  # the targets stay
+
+
+def test_an_edge_occluder_covers_what_it_cuts_from_the_box_and_leaves_the_rest() -> None:
+    """A noise-textured object on grey: the box loses at most edge_occluder_max_cut of one extent, every pixel
+    it loses is painted over (a resized texture does not reproduce the noise in place), and some of the object
+    is still seen inside the cut box."""
+    image = np.full((240, 320, 3), 120, np.uint8)
+    image[80:160, 100:200] = np.random.default_rng(0).integers(0, 256, (80, 100, 3), dtype=np.uint8)
+    image[20:60, 250:300] = (255, 0, 0)  # a neighbour
+    bbox, others = np.array([100.0, 80.0, 100.0, 80.0]), np.array([[250.0, 20.0, 50.0, 40.0]])
+    cfg = dataclasses.replace(QUIET, edge_occluder_prob=1.0, edge_occluder_max_cut=0.5)
+    cut_any = 0
+    for seed in range(30):
+        out, box = occlude_box_edge(image, bbox, others, cfg, np.random.default_rng(seed))
+        assert out is not image and out.shape == image.shape
+        x, y, w, h = box
+        assert x >= 100 and y >= 80 and x + w <= 200 and y + h <= 160  # inside the old box
+        assert (w == 100 or h == 80) and w >= 50 and h >= 40  # one axis cut, by at most half
+        kept = np.all(out == image, axis=2)
+        lost = np.zeros_like(kept)
+        lost[80:160, 100:200] = True
+        lost[int(np.floor(y)):int(np.ceil(y + h)), int(np.floor(x)):int(np.ceil(x + w))] = False
+        assert not kept[lost].any()  # what the box lost is covered
+        assert kept[int(np.ceil(y)):int(y + h), int(np.ceil(x)):int(x + w)].mean() > 0.2  # the rest is partly seen
+        cut_any += w * h < 0.95 * 100 * 80
+    assert cut_any >= 15  # most draws cut the box noticeably
+
+
+def test_the_dataset_cuts_the_box_and_its_targets_follow(tmp_path: Path) -> None:
+    """With an edge occluder the sample's crop geometry comes from the cut box, the pose targets stay."""
+    write_dataset(tmp_path, n_images=2)
+    objects = ObjectRegistry.from_models_dir(tmp_path / "models", load_meshes=False)
+    still = dataclasses.replace(QUIET, box_shift=0.0, box_scale=0.0)
+    base = SampleConfig(input_size=32, fp_wrong_class=0.0, fp_background=0.0, aug=still)
+    plain = RoiDataset([tmp_path / "test"], objects, base, seed=1)
+    cut = RoiDataset([tmp_path / "test"], objects, dataclasses.replace(
+        base, aug=dataclasses.replace(base.aug, edge_occluder_prob=1.0)), seed=1)
+    changed = 0
+    for i in range(len(plain)):
+        a, b = plain[i], cut[i]
+        assert np.array_equal(a["R"].numpy(), b["R"].numpy()) and np.array_equal(a["t"].numpy(), b["t"].numpy())
+        assert float(b["side"]) <= float(a["side"]) + 1e-9
+        changed += not np.allclose(a["center"].numpy(), b["center"].numpy())
+        assert np.array_equal(b["image"].numpy(), cut[i]["image"].numpy())  # deterministic
+    assert changed > 0
