@@ -114,20 +114,36 @@ def fold_batchnorms(stem: EfficientNetStem) -> EfficientNetStem:
 class CnnPatchEmbed(nn.Module):
     """Pretrained CNN stem + 1x1 projection: images (B, 3, S, S) -> tokens (B, h*w, dim), (h, w).
 
-    `frozen` (set by training) keeps the stem's weights out of the backward pass; its BatchNorm
-    statistics are never updated either way (see the module docstring).
+    `frozen_stages` (set by training) is how much of the stem stays out of the backward pass: the stem
+    convolution and its first `frozen_stages` block stages; 0 (the default) trains it all, all of them
+    freeze the whole stem. Its BatchNorm statistics are never updated either way (see the module docstring).
     """
 
     def __init__(self, name: str, dim: int) -> None:
         super().__init__()
         self.cnn = EfficientNetStem(name).to(memory_format=torch.channels_last)  # 1.9x faster on CPU
         self.proj = nn.Conv2d(self.cnn.spec.channels, dim, kernel_size=1)
-        self.frozen = False
+        self.frozen_stages = 0
+
+    @property
+    def frozen(self) -> bool:
+        return self.frozen_stages == len(self.cnn.blocks)
 
     def freeze(self, frozen: bool = True) -> None:
-        self.frozen = frozen
-        for p in self.cnn.parameters():
-            p.requires_grad_(not frozen)
+        self.freeze_stages(len(self.cnn.blocks) if frozen else 0)
+
+    def freeze_stages(self, stages: int) -> None:
+        """Keep the stem convolution and the first `stages` block stages out of training (no gradients);
+        0 trains the whole stem, len(cnn.blocks) none of it."""
+        n = len(self.cnn.blocks)
+        if not 0 <= stages <= n:
+            raise ValueError(f"frozen stem stages must be in [0, {n}] for stem {self.cnn.name!r}, got {stages}")
+        self.frozen_stages = stages
+        for p in (*self.cnn.conv_stem.parameters(), *self.cnn.bn1.parameters()):
+            p.requires_grad_(stages == 0)
+        for i, stage in enumerate(self.cnn.blocks):
+            for p in stage.parameters():
+                p.requires_grad_(i >= stages)
 
     def train(self, mode: bool = True) -> CnnPatchEmbed:
         super().train(mode)
@@ -136,23 +152,25 @@ class CnnPatchEmbed(nn.Module):
 
     def fuse_batchnorms(self) -> None:
         """From now on run a copy of the stem with its BatchNorms folded (fold_batchnorms) wherever the stem gets
-        no gradient: in eval mode, and in training while frozen. 1.9x faster on CPU (batch 32 at 128 px, one
-        thread, 2026-12-19). The copy is no submodule: parameters and state dict stay the stem's own. Call it
-        after the module's last .to() and weight load; a later change of the stem's weights needs a new call.
+        no gradient: in eval mode, and for its frozen stages in training. 1.9x faster on CPU (batch 32 at 128 px,
+        one thread, 2026-12-19). The copy is no submodule: parameters and state dict stay the stem's own. Call it
+        after the module's last .to() and weight load; the copy's stages that train go stale and are not used
+        while they train, and a change of the frozen ones' weights needs a new call.
         """
         self.__dict__["_fused_cnn"] = fold_batchnorms(self.cnn)
 
     def forward(self, x: Tensor) -> tuple[Tensor, tuple[int, int]]:
         x = x.contiguous(memory_format=torch.channels_last)
-        fused = self.__dict__.get("_fused_cnn") if self.frozen or not self.training else None
-        if fused is not None:
-            with torch.no_grad():
-                features = fused(x)
-        elif self.frozen:
-            with torch.no_grad():
-                features = self.cnn(x)
+        fused = self.__dict__.get("_fused_cnn")
+        cut = self.frozen_stages
+        if cut == 0:  # the whole stem trains: its folded copy only where nothing trains (inference)
+            features = fused(x) if fused is not None and not self.training else self.cnn(x)
         else:
-            features = self.cnn(x)
+            head = fused if fused is not None else self.cnn
+            with torch.no_grad():
+                features = head.blocks[:cut](head.bn1(head.conv_stem(x)))
+            if cut < len(self.cnn.blocks):
+                features = self.cnn.blocks[cut:](features)
         y = self.proj(features)
         return y.flatten(2).transpose(1, 2), (y.shape[-2], y.shape[-1])
 

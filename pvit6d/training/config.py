@@ -48,8 +48,11 @@ class TrainConfig:
     init_checkpoint: str = ""  # optional PViT-6D checkpoint folder to fine-tune from (same network, same objects)
     # Hybrid variants (a pretrained CNN stem, e.g. "lite0"): a new run starts the stem from the ImageNet weights
     # of its package (the train extra); its lr is lr * stem_lr_scale, and 0 freezes it (no gradients at all).
+    # With stem_lr_scale > 0, the stem convolution and the first stem_frozen_stages block stages stay frozen
+    # all the same (0: the whole stem trains).
     pretrained_stem: bool = True
     stem_lr_scale: float = 0.0
+    stem_frozen_stages: int = 0
     # optimisation (the paper's recipe)
     epochs: int = 150
     epoch_size: int = 0  # samples per epoch (0: every instance once)

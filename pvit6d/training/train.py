@@ -138,7 +138,8 @@ def param_groups(model: torch.nn.Module, weight_decay: float, lr: float, stem_lr
 
 
 def prepare_stem(model: PViT6D, cfg: TrainConfig, new_run: bool) -> None:
-    """A hybrid variant's CNN stem: ImageNet weights for a new run (all or nothing), frozen at stem_lr_scale 0."""
+    """A hybrid variant's CNN stem: ImageNet weights for a new run (all or nothing), frozen at stem_lr_scale 0,
+    else frozen up to its stem_frozen_stages-th block stage."""
     from pvit6d.models.cnn_stem import CnnPatchEmbed, load_pretrained_stem
 
     embed = model.backbone.patch_embed
@@ -146,9 +147,14 @@ def prepare_stem(model: PViT6D, cfg: TrainConfig, new_run: bool) -> None:
         return
     if cfg.stem_lr_scale < 0:
         raise ValueError(f"stem_lr_scale must be >= 0, got {cfg.stem_lr_scale}")
+    n = len(embed.cnn.blocks)
+    if cfg.stem_lr_scale > 0 and not 0 <= cfg.stem_frozen_stages < n:
+        raise ValueError(f"stem_frozen_stages must be in [0, {n - 1}] for a stem that trains "
+                         f"(stem_lr_scale > 0; {n} freezes all of it, as stem_lr_scale = 0 does), "
+                         f"got {cfg.stem_frozen_stages}")
     if new_run and cfg.pretrained_stem and not cfg.init_checkpoint:
         load_pretrained_stem(embed.cnn)
-    embed.freeze(cfg.stem_lr_scale == 0)
+    embed.freeze_stages(n if cfg.stem_lr_scale == 0 else cfg.stem_frozen_stages)
 
 
 def lr_factor(step: int, warmup_steps: int, total_steps: int) -> float:
@@ -366,8 +372,8 @@ def train(cfg: TrainConfig) -> Path:
         out_dir.mkdir(parents=True, exist_ok=True)
         (out_dir / "config.json").write_text(json.dumps(config_to_dict(cfg), indent=2) + "\n")
     embed = model.backbone.patch_embed
-    if getattr(embed, "frozen", False):
-        embed.fuse_batchnorms()  # its final weights are loaded: a frozen stem runs folded (1.9x faster)
+    if getattr(embed, "frozen_stages", 0) > 0:
+        embed.fuse_batchnorms()  # its final weights are loaded: the frozen stages run folded (1.9x faster)
     net = DistributedDataParallel(model) if world > 1 else model
     val_idx = list(range(rank, len(val_set), world))
     val_loader = DataLoader(Subset(val_set, val_idx), batch_size=local_batch, num_workers=cfg.workers)
