@@ -33,7 +33,7 @@ from pvit6d.synth.camera_setup import load_camera_json
 from pvit6d.synth.degradations import composite, degrade
 from pvit6d.synth.distractors import DistractorShape, build_distractor_pool
 from pvit6d.synth.mesh_loading import ObjectModel, load_models
-from pvit6d.synth.options import LAYOUTS, STYLES, SynthOptions, make_options, options_to_json
+from pvit6d.synth.options import LAYOUTS, STYLES, TABLE_FOOTPRINTS, SynthOptions, make_options, options_to_json
 from pvit6d.synth.scene_sampling import SceneSpec, sample_scene
 from pvit6d.synth.shifted_style import photo_background, sensor_degrade
 from pvit6d.synth.tabletop import RestingPoses, resting_poses, sample_tabletop_scene
@@ -265,6 +265,17 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--table-upright", type=float, default=d.table_upright,
                         help="tabletop: share of objects standing upright (model +z up) instead of in a "
                              f"stable pose of their convex hull (default {d.table_upright})")
+    parser.add_argument("--table-footprint", choices=TABLE_FOOTPRINTS, default=d.table_footprint,
+                        help="tabletop: keep objects apart by their bounding circles (times the separation) or "
+                             "only by their footprints' outlines (packed side by side, hiding each other; "
+                             f"default {d.table_footprint})")
+    parser.add_argument("--cluster-probability", type=float, default=d.cluster_probability,
+                        help=f"share of images whose objects are grouped around one point (default "
+                             f"{d.cluster_probability})")
+    parser.add_argument("--table-cluster-spread", type=float, default=d.table_cluster_spread, nargs=2,
+                        metavar=("A", "B"), help="tabletop: grouped objects lie within a normal of standard "
+                        "deviation A x their footprint radius + B mm about the group's point (default "
+                        f"{d.table_cluster_spread[0]} {d.table_cluster_spread[1]})")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR/<split>")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -300,6 +311,9 @@ def run_synth(args: argparse.Namespace) -> int:
         "table_roll_deg": tuple(args.table_roll_deg),
         "table_tile_mm": tuple(args.table_tile_mm),
         "table_upright": args.table_upright,
+        "table_footprint": args.table_footprint,
+        "table_cluster_spread": tuple(args.table_cluster_spread),
+        "cluster_probability": args.cluster_probability,
         "overwrite": args.overwrite,
     }
     if args.camera is not None:

@@ -20,6 +20,7 @@ STYLES = ("default", "shifted")
 # "floating": objects at sampled view angles in free space (scene_sampling.py).
 # "tabletop": objects resting on a textured plane seen from above, shadows (tabletop.py).
 LAYOUTS = ("floating", "tabletop")
+TABLE_FOOTPRINTS = ("circle", "outline")
 
 
 class InvalidSynthOptionError(ValueError):
@@ -79,6 +80,13 @@ class SynthOptions:
     table_roll_deg: tuple[float, float] = (-30.0, 30.0)  # camera roll about its optical axis
     table_tile_mm: tuple[float, float] = (250.0, 1000.0)  # side of one repeat of the table texture
     table_upright: float = 0.0  # share of objects standing on their own base (model +z up), not dropped
+    # How objects on the table are kept apart: "circle", their footprints' bounding circles at least
+    # `separation` times the sum of their radii apart; "outline", only their footprints' convex outlines may not
+    # overlap, so they may stand side by side and hide each other as closely as real objects on a table do.
+    table_footprint: str = "circle"  # one of TABLE_FOOTPRINTS
+    # Grouped objects (cluster_probability) stand around one table point, each drawn from a normal of standard
+    # deviation a * its footprint radius + b mm about it: (a, b).
+    table_cluster_spread: tuple[float, float] = (0.35, 60.0)
 
     # Output.
     images_per_scene: int = 1000
@@ -127,6 +135,12 @@ class SynthOptions:
         _check_between("table_elevation_deg", self.table_elevation_deg[0], 1.0, 90.0)
         _check_between("table_elevation_deg", self.table_elevation_deg[1], 1.0, 90.0)
         _check_between("table_upright", self.table_upright, 0.0, 1.0)
+        if min(self.table_cluster_spread) < 0:
+            raise InvalidSynthOptionError(f"table_cluster_spread must be >= 0, got {self.table_cluster_spread}")
+        if self.table_footprint not in TABLE_FOOTPRINTS:
+            raise InvalidSynthOptionError(
+                f"table_footprint must be one of {TABLE_FOOTPRINTS}, got {self.table_footprint!r}"
+            )
         if self.table_tile_mm[0] <= 0:
             raise InvalidSynthOptionError(f"table_tile_mm must be positive, got {self.table_tile_mm}")
         if self.image_format not in IMAGE_FORMATS:

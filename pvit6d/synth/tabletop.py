@@ -17,6 +17,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+import cv2
 import numpy as np
 import trimesh
 
@@ -48,8 +49,9 @@ class RestingPoses:
 
     rotations (K, 3, 3): model-to-table rotations; heights (K,) mm: how far the model origin lies
     above the plane when the model rests on it; footprints (K,) mm: the largest horizontal
-    distance of the model's surface from its origin; probabilities (K,): how often each is drawn
-    (the quasi-static probability of landing in it, sums to 1). The last pose is the model's own
+    distance of the model's surface from its origin; outlines (K of (M_k, 2) float32) mm: the convex outline of
+    the model's footprint on the plane (its surface seen from above), about its origin; probabilities (K,): how
+    often each is drawn (the quasi-static probability of landing in it, sums to 1). The last pose is the model's own
     upright one (identity rotation: its +z up, as BOP models of standing objects are built), with
     probability 0: drawn only by `SynthOptions.table_upright`.
     """
@@ -58,6 +60,7 @@ class RestingPoses:
     heights: np.ndarray
     footprints: np.ndarray
     probabilities: np.ndarray
+    outlines: tuple[np.ndarray, ...]
 
 
 def resting_poses(vertices: np.ndarray) -> RestingPoses:
@@ -71,8 +74,31 @@ def resting_poses(vertices: np.ndarray) -> RestingPoses:
     rested = np.einsum("kij,nj->kni", rotations, np.asarray(hull.vertices))
     heights = -rested[:, :, 2].min(axis=1)
     footprints = np.linalg.norm(rested[:, :, :2], axis=2).max(axis=1)
+    outlines = tuple(cv2.convexHull(np.ascontiguousarray(r[:, :2], dtype=np.float32))[:, 0] for r in rested)
     p = np.asarray(probabilities, dtype=np.float64)[keep]
-    return RestingPoses(rotations, heights, footprints, np.append(p / p.sum(), 0.0))
+    return RestingPoses(rotations, heights, footprints, np.append(p / p.sum(), 0.0), outlines)
+
+
+def outlines_overlap(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two convex outlines (N, 2) and (M, 2) float32 mm share more than 1 mm^2 (touching is allowed)."""
+    return float(cv2.intersectConvexConvex(a, b)[0]) > 1.0
+
+
+SLIDE_STEP_MM = 4.0
+SLIDE_MAX_MM = 2000.0
+
+
+def _slide_free(shape: np.ndarray, xy: np.ndarray, direction: float, others: list[np.ndarray]) -> np.ndarray:
+    """The first position along `direction` (radians, in table xy) from `xy`, in steps of SLIDE_STEP_MM, where
+    the outline `shape` (M, 2) about the origin overlaps none of `others`: objects of a group end up side by
+    side (within a step of touching). Gives up at SLIDE_MAX_MM (the caller's overlap test then refuses it)."""
+    step = SLIDE_STEP_MM * np.array([math.cos(direction), math.sin(direction)])
+    for i in range(int(SLIDE_MAX_MM / SLIDE_STEP_MM) + 1):
+        at = xy + i * step
+        moved = shape + at.astype(np.float32)
+        if not any(outlines_overlap(moved, other) for other in others):
+            return at
+    return xy
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -120,7 +146,8 @@ def sample_tabletop_scene(
     model; distractor_half_extents (M, 3): half the extents of each unit-size distractor primitive.
     Objects sit in one of their resting poses (upright with probability `table_upright`), turned about
     the vertical, at table points seen through random pixels (or around one point with
-    `cluster_probability`), their footprints apart.
+    `cluster_probability`), their footprints apart: their bounding circles (`table_footprint = "circle"`) or
+    only their outlines (`"outline"`).
     """
     camera = jitter_camera(options.camera, rng, options.focal_jitter, options.principal_jitter_px)
     elevation = math.radians(rng.uniform(*options.table_elevation_deg))
@@ -137,6 +164,8 @@ def sample_tabletop_scene(
         cluster = _table_point(camera, R_ct, t_ct, rng.uniform(0.25, 0.75) * camera.width,
                                rng.uniform(0.3, 0.8) * camera.height)
     placed: list[tuple[np.ndarray, float]] = []  # table xy and footprint radius
+    outlines: list[np.ndarray] = []  # the placed objects' footprint outlines in table xy (outline mode)
+    by_outline = options.table_footprint == "outline"
     objects: list[ObjectPlacement] = []
     for slot_index in chosen:
         model_index, slot = divmod(int(slot_index), options.max_instances_per_object)
@@ -147,20 +176,33 @@ def sample_tabletop_scene(
             else:
                 k = int(rng.choice(len(poses.probabilities), p=poses.probabilities))
             if cluster is not None:
-                point = cluster + np.append(rng.normal(0.0, 0.35 * poses.footprints[k] + 60.0, 2), 0.0)
+                a, b = options.table_cluster_spread
+                point = cluster + np.append(rng.normal(0.0, a * poses.footprints[k] + b, 2), 0.0)
             else:
                 point = _table_point(camera, R_ct, t_ct, rng.uniform(0, camera.width), rng.uniform(0, camera.height))
             if point is None:
                 continue
             xy, footprint = point[:2], float(poses.footprints[k])
-            if all(np.linalg.norm(xy - q) >= options.separation * (footprint + r) for q, r in placed):
-                R_to = _rot_z(rng.uniform(0.0, 2.0 * math.pi)) @ poses.rotations[k]
+            if by_outline:
+                turn = _rot_z(rng.uniform(0.0, 2.0 * math.pi))
+                shape = poses.outlines[k] @ turn[:2, :2].T.astype(np.float32)
+                if cluster is not None:  # slide away from the group's point until it touches the others
+                    xy = _slide_free(shape, xy, rng.uniform(0.0, 2.0 * math.pi), outlines)
+                outline = shape + xy.astype(np.float32)
+                free = not any(outlines_overlap(outline, other) for other in outlines)
+            else:
+                free = all(np.linalg.norm(xy - q) >= options.separation * (footprint + r) for q, r in placed)
+                turn = _rot_z(rng.uniform(0.0, 2.0 * math.pi)) if free else None
+            if free:
+                R_to = turn @ poses.rotations[k]
                 t = R_ct @ np.array([xy[0], xy[1], poses.heights[k]]) + t_ct
                 if t[2] >= float(radii[model_index]) + MIN_CLEARANCE_MM:
                     break
         else:
             continue  # no room left for this object: the image gets one object fewer
         placed.append((xy, footprint))
+        if by_outline:
+            outlines.append(outline)
         objects.append(ObjectPlacement(model_index, slot, R_ct @ R_to, t, *_object_look(rng, options)))
 
     distractors = _table_distractors(rng, camera, R_ct, t_ct, distractor_half_extents, options, placed)

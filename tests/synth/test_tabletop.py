@@ -6,6 +6,7 @@ import json
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import trimesh
@@ -32,6 +33,11 @@ def test_resting_poses_of_a_box_lie_flat_on_its_faces() -> None:
     rested = np.asarray(BOX.vertices) @ poses.rotations[0].T
     assert rested[:, 2].min() == pytest.approx(-10.0)
     assert poses.footprints[0] == pytest.approx(math.hypot(50.0, 30.0))
+    # Its footprint outline on the largest face is that face: 100 x 60 mm about the origin.
+    assert cv2.contourArea(poses.outlines[0]) == pytest.approx(6000.0, rel=1e-5)
+    half_sides = np.abs(poses.outlines[0]).max(axis=0)
+    np.testing.assert_allclose(sorted(half_sides), [30.0, 50.0], rtol=1e-5)
+    np.testing.assert_allclose(half_sides, np.abs(rested[:, :2]).max(axis=0), rtol=1e-5)
 
 
 def test_table_camera_looks_down_at_the_table_origin() -> None:
@@ -79,6 +85,56 @@ def test_objects_and_distractors_stand_on_the_plane_below_the_camera(seed: int) 
             assert light.vector @ normal < 0
 
 
+def _table_outlines(spec) -> list[np.ndarray]:
+    """Each placed box's footprint on the table: the convex outline of its vertices in table xy."""
+    origin, R_table = spec.table.t, spec.table.R
+    out = []
+    for obj in spec.objects:
+        table_xyz = (np.asarray(BOX.vertices) @ obj.R.T + obj.t - origin) @ R_table
+        out.append(cv2.convexHull(table_xyz[:, :2].astype(np.float32))[:, 0])
+    return out
+
+
+def test_outline_footprints_pack_objects_side_by_side_without_overlapping() -> None:
+    poses = [resting_poses(np.asarray(BOX.vertices))] * 6
+    half = np.array([[0.5, 0.5, 0.5]])
+    nearest = {}
+    for footprint in ("circle", "outline"):
+        gaps = []
+        for seed in range(12):
+            opts = make_options(layout="tabletop", objects_per_image=(6, 6), distractors_per_image=(0, 0),
+                                cluster_probability=1.0, table_upright=1.0, table_footprint=footprint)
+            spec = sample_tabletop_scene(np.random.default_rng(seed), poses, [BOX.scale / 2] * 6, half, opts)
+            outlines = _table_outlines(spec)
+            centres = [(spec.table.R.T @ (o.t - spec.table.t))[:2] for o in spec.objects]
+            for i in range(len(outlines)):
+                for j in range(i):
+                    if footprint == "outline":  # touching at most (circles may overlap by 1 - separation)
+                        assert cv2.intersectConvexConvex(outlines[i], outlines[j])[0] <= 1.5
+                    gaps.append(float(np.linalg.norm(centres[i] - centres[j])))
+        nearest[footprint] = min(gaps)
+    # Lying on their largest face (upright), bounding circles keep the boxes' centres 0.8 x 2 x their half
+    # diagonal apart; outlines let them stand closer, as boxes side by side do.
+    assert nearest["circle"] >= 0.8 * 2 * math.hypot(50.0, 30.0) - 1e-6
+    assert nearest["outline"] < 0.8 * 2 * math.hypot(50.0, 30.0) - 10.0
+
+
+def test_a_tight_group_of_outlines_stands_side_by_side() -> None:
+    poses = [resting_poses(np.asarray(BOX.vertices))] * 6
+    opts = make_options(layout="tabletop", objects_per_image=(6, 6), distractors_per_image=(0, 0),
+                        cluster_probability=1.0, table_footprint="outline", table_cluster_spread=(0.0, 0.0))
+    for seed in range(6):
+        spec = sample_tabletop_scene(np.random.default_rng(seed), poses, [BOX.scale / 2] * 6, np.ones((1, 3)), opts)
+        outlines = _table_outlines(spec)
+        assert len(outlines) == 6  # sliding always finds room
+        for i, outline in enumerate(outlines):
+            others = [o for j, o in enumerate(outlines) if j != i]
+            assert all(cv2.intersectConvexConvex(outline, o)[0] <= 1.5 for o in others)
+            centre = outline.mean(axis=0)
+            grown = (centre + 1.2 * (outline - centre)).astype(np.float32)  # 6 to 10 mm wider each side
+            assert any(cv2.intersectConvexConvex(grown, o)[0] > 1.5 for o in others)  # it touches a neighbour
+
+
 def test_upright_objects_keep_their_model_z_along_the_table_normal() -> None:
     for seed in range(5):
         spec, _ = _scene(seed, table_upright=1.0)
@@ -104,6 +160,10 @@ def test_bad_layout_options_are_refused() -> None:
         make_options(table_elevation_deg=(-10.0, 40.0))
     with pytest.raises(InvalidSynthOptionError, match="table_upright"):
         make_options(table_upright=1.5)
+    with pytest.raises(InvalidSynthOptionError, match="table_footprint"):
+        make_options(table_footprint="square")
+    with pytest.raises(InvalidSynthOptionError, match="table_cluster_spread"):
+        make_options(table_cluster_spread=(-0.1, 10.0))
     with pytest.raises(InvalidSynthOptionError, match="table_tile_mm"):
         make_options(table_tile_mm=(0.0, 100.0))
 
