@@ -88,17 +88,20 @@ SLIDE_STEP_MM = 4.0
 SLIDE_MAX_MM = 2000.0
 
 
-def _slide_free(shape: np.ndarray, xy: np.ndarray, direction: float, others: list[np.ndarray]) -> np.ndarray:
+def _slide_free(shape: np.ndarray, xy: np.ndarray, direction: float | None,
+                others: list[np.ndarray]) -> np.ndarray | None:
     """The first position along `direction` (radians, in table xy) from `xy`, in steps of SLIDE_STEP_MM, where
     the outline `shape` (M, 2) about the origin overlaps none of `others`: objects of a group end up side by
-    side (within a step of touching). Gives up at SLIDE_MAX_MM (the caller's overlap test then refuses it)."""
-    step = SLIDE_STEP_MM * np.array([math.cos(direction), math.sin(direction)])
-    for i in range(int(SLIDE_MAX_MM / SLIDE_STEP_MM) + 1):
+    side (within a step of touching). None if there is none within SLIDE_MAX_MM; `direction` None tries `xy`
+    alone."""
+    steps = 1 if direction is None else int(SLIDE_MAX_MM / SLIDE_STEP_MM) + 1
+    step = np.zeros(2) if direction is None else SLIDE_STEP_MM * np.array([math.cos(direction), math.sin(direction)])
+    for i in range(steps):
         at = xy + i * step
         moved = shape + at.astype(np.float32)
         if not any(outlines_overlap(moved, other) for other in others):
             return at
-    return xy
+    return None
 
 
 def _rot_z(angle: float) -> np.ndarray:
@@ -186,10 +189,12 @@ def sample_tabletop_scene(
             if by_outline:
                 turn = _rot_z(rng.uniform(0.0, 2.0 * math.pi))
                 shape = poses.outlines[k] @ turn[:2, :2].T.astype(np.float32)
-                if cluster is not None:  # slide away from the group's point until it touches the others
-                    xy = _slide_free(shape, xy, rng.uniform(0.0, 2.0 * math.pi), outlines)
-                outline = shape + xy.astype(np.float32)
-                free = not any(outlines_overlap(outline, other) for other in outlines)
+                # a grouped object slides away from the group's point until it touches the others
+                direction = rng.uniform(0.0, 2.0 * math.pi) if cluster is not None else None
+                at = _slide_free(shape, xy, direction, outlines)
+                free = at is not None
+                if free:
+                    xy, outline = at, shape + at.astype(np.float32)
             else:
                 free = all(np.linalg.norm(xy - q) >= options.separation * (footprint + r) for q, r in placed)
                 turn = _rot_z(rng.uniform(0.0, 2.0 * math.pi)) if free else None
