@@ -52,9 +52,9 @@ EOF
 # 2. the model benchmark
 if [ "$mode" = gpu ]; then
   timeout 240 "$PY" bench/model.py --device cuda --variants s,b --batches 1,8,32,128 --repeats 3 --no-train \
-    --json "$OUT/model.json"
+    --precisions fp32,bf16 --json "$OUT/model.json"
 else
-  timeout 300 "$PY" bench/model.py --device cpu --quick --no-train --json "$OUT/model.json"
+  timeout 300 "$PY" bench/model.py --device cpu --quick --no-train --precisions fp32,bf16 --json "$OUT/model.json"
 fi
 
 # 3. the service benchmark

@@ -1,13 +1,14 @@
 """Benchmark the PViT-6D network (MViTv2 backbone) against timm's MViTv2 measured in the same run.
 
 Inference (per variant s, b): parameters, GFLOPs per RoI (torch.utils.flop_counter), RoIs/s at
-batch 1, 8, 32 in fp32 and bf16 for ours and timm's mvitv2_small / mvitv2_base, with ratios.
+batch 1, 8, 32 in fp32 and bf16 for ours and timm's mvitv2_small / mvitv2_base, with ratios (by default
+bf16 only where the device has bf16 units: on a CPU without them it is emulated and several times slower).
   ours fp32   : the model in fp32
   ours bf16   : the model cast to bf16 (module.to(torch.bfloat16), bf16 input)
   ours autocast: fp32 model under torch.autocast(bfloat16)
   timm fp32 / timm bf16 (= torch.autocast(bfloat16), timm's own recipe)
-Training (the CPU variants, default xxs and xs at 128 px): fwd + bwd + AdamW step, batch 32, in fp32
-and under bf16 autocast: the speed of the bundled model's training recipe.
+Training (the CPU variants, default xxs, xs and lite0 at 128 px): fwd + bwd + AdamW step, batch 32, in fp32
+and under bf16 autocast (where the device has bf16 units): the speed of the training recipes.
 
 Timings are the best of --repeats runs, contenders interleaved run by run, after one warm-up:
 this machine is shared, and interleaving exposes ours and timm to the same load.
@@ -38,6 +39,7 @@ if str(REPO) not in sys.path:  # `python bench/model.py` from anywhere
     sys.path.insert(0, str(REPO))
 
 from bench.md_section import replace_section  # noqa: E402
+from pvit6d.device import supports_bf16  # noqa: E402
 from pvit6d.models.cnn_stem import CnnPatchEmbed  # noqa: E402
 from pvit6d.models.mvitv2 import VARIANTS  # noqa: E402
 from pvit6d.models.pvit6d import create_model  # noqa: E402
@@ -151,15 +153,19 @@ def inference_rows(variant: str, args: argparse.Namespace, device: torch.device)
     for batch in args.batches:
         images = torch.randn(batch, 3, size, size, device=device)
         images16 = images.bfloat16()
+        timings = {}
         with torch.inference_mode():
-            t32 = race({"ours": partial(ours_fn, images), "timm": partial(ref, images)}, args.repeats, device)
-            contenders = {
-                "ours": partial(ours16_fn, images16),
-                "timm": under_autocast(ref, images),
-                "ours_ac": under_autocast(ours_fn, images),
-            }
-            t16 = race(contenders, args.repeats, device)
-        for dtype, t in (("fp32", t32), ("bf16", t16)):
+            if "fp32" in args.precisions:
+                timings["fp32"] = race({"ours": partial(ours_fn, images), "timm": partial(ref, images)},
+                                       args.repeats, device)
+            if "bf16" in args.precisions:
+                contenders = {
+                    "ours": partial(ours16_fn, images16),
+                    "timm": under_autocast(ref, images),
+                    "ours_ac": under_autocast(ours_fn, images),
+                }
+                timings["bf16"] = race(contenders, args.repeats, device)
+        for dtype, t in timings.items():
             row = dict(info, batch=batch, dtype=dtype, ours_rois_s=batch / t["ours"], timm_rois_s=batch / t["timm"])
             row["ratio"] = row["ours_rois_s"] / row["timm_rois_s"]
             extra = f"{'':>13}"
@@ -178,8 +184,8 @@ def training_row(variant: str, size: int, precision: str, args: argparse.Namespa
     torch.manual_seed(0)
     model, fn, _ = make_ours(variant, size)
     embed = model.backbone.patch_embed
-    if isinstance(embed, CnnPatchEmbed):
-        embed.freeze()  # a hybrid's pretrained stem, frozen as its default config trains it (stem_lr_scale 0)
+    if isinstance(embed, CnnPatchEmbed):  # a hybrid's pretrained stem, frozen as far as its chain's last stage has it
+        embed.freeze_stages(stem_frozen_stages(len(embed.cnn.blocks)))
     model = model.train().to(device)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     images = torch.randn(args.train_batch, 3, size, size, device=device)
@@ -195,6 +201,17 @@ def training_row(variant: str, size: int, precision: str, args: argparse.Namespa
     t = race({"step": step}, args.train_repeats, device)["step"]
     return {"variant": variant, "input": size, "precision": precision, "batch": args.train_batch,
             "params_M": n_params(model), "train_rois_s": args.train_batch / t}
+
+
+def stem_frozen_stages(n_stages: int) -> int:
+    """How many of a pretrained stem's n_stages block stages the default chain's last stage keeps frozen
+    (pvit6d/configs/default_stageN.toml with the highest N; all of them where the stem does not train)."""
+    from pvit6d.training.config import load_config
+
+    configs = REPO / "pvit6d" / "configs"
+    last = max(configs.glob("default_stage*.toml"), key=lambda p: int(p.stem.removeprefix("default_stage")))
+    cfg = load_config(last, [])
+    return n_stages if cfg.stem_lr_scale == 0 else cfg.stem_frozen_stages
 
 
 def bench_training(args: argparse.Namespace, device: torch.device) -> list[dict[str, Any]]:
@@ -238,12 +255,17 @@ def markdown(result: dict[str, Any], flags: str) -> str:
             met = "" if target is None else f">= {target} ({'met' if r['ratio'] >= target else '**missed**'})"
             lines.append(f"| {r['batch']} | {r['dtype']} | {r['ours_rois_s']:.1f} | {r['timm_rois_s']:.1f} | "
                          f"{r['ratio']:.2f} | {met} |")
-        lines += ["", "bf16: ours cast to bf16, timm under bf16 autocast (its own recipe)."]
+        if any(r["dtype"] == "bf16" for r in vr):
+            lines += ["", "bf16: ours cast to bf16, timm under bf16 autocast (its own recipe)."]
+        else:
+            lines += ["", "fp32 only: the device has no bf16 units (`pvit6d.device.supports_bf16`), where bf16 is "
+                      "emulated and several times slower than fp32; `--precisions fp32,bf16` measures it anyway."]
     train = result.get("training", [])
     if train:
         lines += ["", f"### Training speed (fwd + bwd + AdamW, batch {train[0]['batch']}; bf16 = autocast)", ""]
         if any(VARIANTS[r["variant"]].stem != "conv" for r in train):
-            lines += ["Hybrid variants (lite0) with their pretrained stem frozen, as their configs train them.", ""]
+            lines += ["Hybrid variants (lite0) with the first stages of their pretrained stem frozen, as the "
+                      "default chain's last stage trains them.", ""]
         lines += ["| variant | input | precision | params M | RoIs/s | RoIs per hour |", "|---|---|---|---|---|---|"]
         lines += [f"| {r['variant']} | {r['input']} | {r['precision']} | {r['params_M']:.2f} | "
                   f"{r['train_rois_s']:.1f} | {r['train_rois_s'] * 3600:.0f} |" for r in train]
@@ -258,7 +280,10 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--train-variants", default="xxs,xs,lite0")
     parser.add_argument("--train-sizes", default="128")
-    parser.add_argument("--train-precisions", default="fp32,bf16", help="fp32 and/or bf16 (autocast)")
+    parser.add_argument("--precisions", default="auto",
+                        help="fp32 and/or bf16 for the inference table; auto: fp32, and bf16 where the device "
+                             "has bf16 units")
+    parser.add_argument("--train-precisions", default="auto", help="fp32 and/or bf16 (autocast); auto as above")
     parser.add_argument("--train-batch", type=int, default=32)
     parser.add_argument("--train-repeats", type=int, default=2)
     parser.add_argument("--no-train", action="store_true", help="skip the training table")
@@ -276,9 +301,11 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     args.batches = [int(b) for b in args.batches.split(",")]
     args.train_variants = [v for v in args.train_variants.split(",") if v]
     args.train_sizes = [int(s) for s in args.train_sizes.split(",")]
-    args.train_precisions = [p for p in args.train_precisions.split(",") if p]
-    if set(args.train_precisions) - {"fp32", "bf16"}:
-        parser.error(f"--train-precisions takes fp32 and/or bf16, got {args.train_precisions}")
+    for name in ("precisions", "train_precisions"):
+        chosen = [p for p in getattr(args, name).split(",") if p]
+        if chosen != ["auto"] and (not chosen or set(chosen) - {"fp32", "bf16"}):
+            parser.error(f"--{name.replace('_', '-')} takes auto, or fp32 and/or bf16, got {getattr(args, name)}")
+        setattr(args, name, chosen)
     unknown = [v for v in args.variants if v not in TIMM_NAMES] + [v for v in args.train_variants if v not in VARIANTS]
     if unknown:
         parser.error(f"unknown variant(s) {unknown}; inference needs one of {sorted(TIMM_NAMES)}, "
@@ -286,11 +313,20 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+def resolve_precisions(chosen: list[str], device: torch.device) -> list[str]:
+    """["auto"] -> fp32, plus bf16 where the device has bf16 units; anything else as given."""
+    if chosen == ["auto"]:
+        return ["fp32", "bf16"] if supports_bf16(device) else ["fp32"]
+    return chosen
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
+    args.precisions = resolve_precisions(args.precisions, device)
+    args.train_precisions = resolve_precisions(args.train_precisions, device)
     print(f"torch {torch.__version__}, device {device}, {torch.get_num_threads()} threads"
           + (f", {torch.cuda.get_device_name(device)}" if device.type == "cuda" else ""))
     result: dict[str, Any] = {"device": str(device), "threads": torch.get_num_threads(), "torch": torch.__version__}

@@ -443,11 +443,24 @@ def test_rel_pos_tables_resize_to_another_input_size():
         load_pretrained(build_backbone("s", img_size=64), ref.state_dict())
 
 
+def test_bench_measures_bf16_only_where_the_device_has_bf16_units(monkeypatch):
+    from bench import model as bench_model
+
+    cpu = torch.device("cpu")
+    for native, expected in ((False, ["fp32"]), (True, ["fp32", "bf16"])):
+        monkeypatch.setattr(bench_model, "supports_bf16", lambda device, native=native: native)
+        assert bench_model.resolve_precisions(["auto"], cpu) == expected
+        assert bench_model.resolve_precisions(["bf16"], cpu) == ["bf16"]  # asked for, measured anyway
+    with pytest.raises(SystemExit):
+        bench_model.parse_args(["--precisions", "fp16"])
+
+
 def test_bench_quick_runs_and_writes_its_section(tmp_path):
     md = tmp_path / "BENCHMARKS.md"
     md.write_text("# Benchmarks\n\n<!-- model-bench:begin -->\nold\n<!-- model-bench:end -->\n\nnotes\n")
     result = subprocess.run(
-        [sys.executable, str(REPO / "bench" / "model.py"), "--quick", "--write-md", str(md)],
+        [sys.executable, str(REPO / "bench" / "model.py"), "--quick", "--precisions", "fp32,bf16", "--write-md",
+         str(md)],
         capture_output=True, text=True, timeout=300, cwd=tmp_path,
     )
     assert result.returncode == 0, result.stderr[-2000:]
