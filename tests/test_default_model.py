@@ -31,7 +31,7 @@ def test_the_bundled_model_is_packaged_and_small():
     assert files == ["calibration.json", "model.json", "model.safetensors"]
     assert sum(p.stat().st_size for p in Path(DEFAULT_CHECKPOINT).iterdir()) < 50 * 2**20
     sidecar = json.loads((Path(DEFAULT_CHECKPOINT) / "model.json").read_text())
-    assert sidecar["model"]["variant"] == "xs" and sidecar["model"]["abs_pos"] is True
+    assert sidecar["model"]["variant"] == "lite0" and sidecar["model"]["abs_pos"] is True
 
 
 def test_it_ships_calibrated_on_renderings_at_0_9_and_0_75(estimator):
