@@ -407,7 +407,8 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--preprocess-workers", type=int, default=2)
     p.add_argument("--max-batch-rois", type=int, default=32)
     p.add_argument("--max-wait-ms", type=float, default=5.0)
-    p.add_argument("--max-queue-rois", type=int, default=160, help="~1 s of capacity on 2 CPU cores")
+    p.add_argument("--max-queue-rois", type=int, default=160,
+                   help="1 to 2 s of capacity on 2 CPU cores (xs: 1 s, lite0: 1.2-1.9 s)")
     p.add_argument("--concurrency", default="1,4,16,32", help="closed-loop levels")
     p.add_argument("--open-fractions", default="0.25,0.5,0.7,0.9,1.2", help="open-loop levels (x capacity)")
     p.add_argument("--level-s", type=float, default=6.0, help="measured seconds per load level")
