@@ -28,7 +28,7 @@ import platform
 import sys
 import time
 from collections.abc import Callable
-from functools import partial
+from functools import cache, partial
 from pathlib import Path
 from typing import Any
 
@@ -40,9 +40,10 @@ if str(REPO) not in sys.path:  # `python bench/model.py` from anywhere
 
 from bench.md_section import replace_section  # noqa: E402
 from pvit6d.device import supports_bf16  # noqa: E402
-from pvit6d.models.cnn_stem import CnnPatchEmbed  # noqa: E402
 from pvit6d.models.mvitv2 import VARIANTS  # noqa: E402
 from pvit6d.models.pvit6d import create_model  # noqa: E402
+from pvit6d.training.config import TrainConfig, load_config  # noqa: E402
+from pvit6d.training.train import prepare_stem  # noqa: E402
 
 MODEL_BEGIN, MODEL_END = "<!-- model-bench:begin -->", "<!-- model-bench:end -->"
 PAPER_PARAMS_M = {"s": 31.8, "b": 52.2, "l": 213.6}  # PViT-6D paper, Table 1
@@ -183,9 +184,7 @@ def training_row(variant: str, size: int, precision: str, args: argparse.Namespa
     """RoIs/s of full training steps (fwd + bwd + AdamW) in fp32 or under bf16 autocast."""
     torch.manual_seed(0)
     model, fn, _ = make_ours(variant, size)
-    embed = model.backbone.patch_embed
-    if isinstance(embed, CnnPatchEmbed):  # a hybrid's pretrained stem, frozen as far as its chain's last stage has it
-        embed.freeze_stages(stem_frozen_stages(len(embed.cnn.blocks)))
+    prepare_stem(model, last_stage_config(), new_run=False)  # a hybrid's stem frozen as the chain's last stage has it
     model = model.train().to(device)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     images = torch.randn(args.train_batch, 3, size, size, device=device)
@@ -203,15 +202,13 @@ def training_row(variant: str, size: int, precision: str, args: argparse.Namespa
             "params_M": n_params(model), "train_rois_s": args.train_batch / t}
 
 
-def stem_frozen_stages(n_stages: int) -> int:
-    """How many of a pretrained stem's n_stages block stages the default chain's last stage keeps frozen
-    (pvit6d/configs/default_stageN.toml with the highest N; all of them where the stem does not train)."""
-    from pvit6d.training.config import load_config
-
+@cache
+def last_stage_config() -> TrainConfig:
+    """The default chain's last stage (pvit6d/configs/default_stageN.toml with the highest N): how it trains a
+    hybrid's pretrained stem (stem_lr_scale, stem_frozen_stages)."""
     configs = REPO / "pvit6d" / "configs"
     last = max(configs.glob("default_stage*.toml"), key=lambda p: int(p.stem.removeprefix("default_stage")))
-    cfg = load_config(last, [])
-    return n_stages if cfg.stem_lr_scale == 0 else cfg.stem_frozen_stages
+    return load_config(last, [])
 
 
 def bench_training(args: argparse.Namespace, device: torch.device) -> list[dict[str, Any]]:
