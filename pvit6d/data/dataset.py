@@ -140,6 +140,7 @@ class RoiDataset(Dataset):
         H, W = image.shape[:2]
         true_index = self.objects.index(inst.obj_id)
         obj_index, target_index, bbox = true_index, true_index, np.asarray(info.bbox_visib, np.float64)
+        visib_fract = float(info.visib_fract)  # of the object's silhouette; an edge occluder's cut lowers it
         kind = rng.random() if cfg.augment else 1.0
         if kind < cfg.fp_background:
             box = _background_box(scene, inst.im_id, bbox, W, H, rng)
@@ -151,7 +152,9 @@ class RoiDataset(Dataset):
         if cfg.augment and cfg.aug.edge_occluder_prob > 0 and target_index != BACKGROUND:
             others = [i.bbox_visib for g, i in enumerate(scene.gt_info[inst.im_id])
                       if g != inst.gt_index and i.visib_fract >= cfg.min_visib_fract and min(i.bbox_visib[2:]) >= 8]
+            before = bbox
             image, bbox = occlude_box_edge(image, bbox, np.asarray(others, np.float64), cfg.aug, rng)
+            visib_fract *= float(bbox[2] * bbox[3] / max(before[2] * before[3], 1e-9))
         if cfg.augment:
             bbox = jitter_box(bbox, cfg.aug, rng)
         center, side = roi_from_bbox(bbox, cfg.roi_scale)
@@ -183,6 +186,7 @@ class RoiDataset(Dataset):
             "side": torch.tensor(float(side), dtype=torch.float64),
             "focal": torch.tensor(focal, dtype=torch.float64),
             "diameter": torch.tensor(diameter, dtype=torch.float64),
+            "visib_fract": torch.tensor(visib_fract, dtype=torch.float32),
             "key": torch.tensor([inst.split, inst.scene_id, inst.im_id, inst.gt_index]),
         }
 

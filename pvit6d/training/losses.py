@@ -3,7 +3,9 @@
 Pose (positive samples only, DESIGN.md section 4):
   rotation  L_R = min_{S in sym(obj)} avg_x |R_hat x - R S x|_1 over model points x, in units of the
             object diameter (so objects of any size weigh alike); R, R_hat allocentric.
-  centroid  L1 on (gamma_x, gamma_y);   depth  L1 on gamma_z.
+  centroid  L1 on (gamma_x, gamma_y);   depth  L1 on gamma_z, a weighted mean: a sample weighs
+            1 + z_hidden_weight * (1 - visib_fract), so that partly hidden objects, whose depth the
+            visible box tells least about, count more (0: the plain mean).
 Confidence (all samples): the target of class i is GT-Score_i = c_scale(IoU_3D(GT, prediction)) for
 the true class of a positive sample and 0 otherwise (other classes, wrong-class and background
 false positives). The paper writes the loss as -sum_i GT_i log s_i; alone, that term is minimised by
@@ -41,6 +43,11 @@ class LossConfig:
     w_conf: float = 1.0
     n_points: int = 500
     conf_iou_power: float = 1.0  # c_scale(IoU) = IoU ** power
+    z_hidden_weight: float = 0.0  # extra depth-loss weight of a sample per hidden fraction (1 - visib_fract)
+
+    def __post_init__(self) -> None:
+        if not self.z_hidden_weight >= 0.0:
+            raise ValueError(f"loss z_hidden_weight must be >= 0, got {self.z_hidden_weight}")
 
 
 class PoseLoss(nn.Module):
@@ -92,7 +99,8 @@ class PoseLoss(nn.Module):
         pos = positive.float()
         l_rot = (rot_min * pos).sum() / n_pos
         l_centroid = ((gamma[:, :2] - batch["gamma"][:, :2]).abs().sum(-1) * pos).sum() / n_pos
-        l_z = ((gamma[:, 2] - batch["gamma"][:, 2]).abs() * pos).sum() / n_pos
+        w_z = pos * (1.0 + cfg.z_hidden_weight * (1.0 - batch["visib_fract"].float().clamp(0.0, 1.0)))
+        l_z = ((gamma[:, 2] - batch["gamma"][:, 2]).abs() * w_z).sum() / w_z.sum().clamp_min(1.0)
 
         iou = self.box_ious(rot6d.detach(), gamma.detach(), batch, best_sym, input_size, z_mode, allocentric)
         conf_target = torch.zeros_like(logits)

@@ -135,7 +135,8 @@ def test_an_edge_occluder_covers_what_it_cuts_from_the_box_and_leaves_the_rest()
 
 
 def test_the_dataset_cuts_the_box_and_its_targets_follow(tmp_path: Path) -> None:
-    """With an edge occluder the sample's crop geometry comes from the cut box, the pose targets stay."""
+    """With an edge occluder the sample's crop geometry comes from the cut box, the pose targets stay, and the
+    visible fraction the depth loss weighs by drops by the share of the box that was cut."""
     write_dataset(tmp_path, n_images=2)
     objects = ObjectRegistry.from_models_dir(tmp_path / "models", load_meshes=False)
     still = dataclasses.replace(QUIET, box_shift=0.0, box_scale=0.0)
@@ -150,4 +151,11 @@ def test_the_dataset_cuts_the_box_and_its_targets_follow(tmp_path: Path) -> None
         assert float(b["side"]) <= float(a["side"]) + 1e-9
         changed += not np.allclose(a["center"].numpy(), b["center"].numpy())
         assert np.array_equal(b["image"].numpy(), cut[i]["image"].numpy())  # deterministic
+        inst = plain.instances[i]
+        info = plain.scenes[(inst.split, inst.scene_id)].gt_info[inst.im_id][inst.gt_index]
+        assert float(a["visib_fract"]) == pytest.approx(info.visib_fract, abs=1e-6)
+        box_share = (float(b["side"]) / float(a["side"])) ** 2  # square RoIs: side ratio ~ box extent ratio
+        assert float(b["visib_fract"]) <= float(a["visib_fract"]) + 1e-6
+        if box_share < 0.999:
+            assert float(b["visib_fract"]) < float(a["visib_fract"])
     assert changed > 0

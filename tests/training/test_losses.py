@@ -69,3 +69,26 @@ def test_confidence_targets_are_the_pairwise_iou_against_the_chosen_symmetric_co
         checked += 1
     assert checked > 5
     assert 0.0 < float(extra["iou"][batch["positive"]].mean()) < 0.99
+
+
+def test_the_depth_loss_weighs_hidden_objects_by_their_hidden_fraction(loss_and_batch):
+    """z_hidden_weight w: the depth term is the mean of |gamma_z error| weighted by 1 + w (1 - visib_fract) over
+    the positives; w = 0 is the plain mean; the other terms do not change."""
+    plain, batch = loss_and_batch
+    g = torch.Generator().manual_seed(1)
+    gamma = batch["gamma"] + 0.1 * torch.randn(len(batch["R"]), 3, generator=g)
+    out = _output(matrix_to_rotation_6d(batch["R_target"]), gamma, len(plain.objects))
+    weighted = PoseLoss(plain.objects, LossConfig(n_points=64, z_hidden_weight=3.0))
+    pos = batch["positive"]
+    v = batch["visib_fract"].double()
+    assert v[pos].min() < 0.9, "want partly hidden positives"
+    err = (gamma[:, 2] - batch["gamma"][:, 2]).abs().double()
+    _, p0, _ = plain(out, batch, INPUT_SIZE, "sizp", True)
+    _, p3, _ = weighted(out, batch, INPUT_SIZE, "sizp", True)
+    assert p0["z"] == pytest.approx(float(err[pos].mean()), rel=1e-5)
+    w = 1.0 + 3.0 * (1.0 - v[pos])
+    assert p3["z"] == pytest.approx(float((w * err[pos]).sum() / w.sum()), rel=1e-5)
+    assert p3["z"] != pytest.approx(p0["z"], rel=1e-3)
+    assert p3["rot"] == p0["rot"] and p3["centroid"] == p0["centroid"]
+    with pytest.raises(ValueError, match="z_hidden_weight must be >= 0"):
+        LossConfig(z_hidden_weight=-1.0)
