@@ -140,7 +140,8 @@ class RoiDataset(Dataset):
         H, W = image.shape[:2]
         true_index = self.objects.index(inst.obj_id)
         obj_index, target_index, bbox = true_index, true_index, np.asarray(info.bbox_visib, np.float64)
-        visib_fract = float(info.visib_fract)  # of the object's silhouette; an edge occluder's cut lowers it
+        # of the object's silhouette; an edge occluder's cut lowers it (occluders pasted into the crop do not count)
+        visib_fract = float(info.visib_fract)
         kind = rng.random() if cfg.augment else 1.0
         if kind < cfg.fp_background:
             box = _background_box(scene, inst.im_id, bbox, W, H, rng)
