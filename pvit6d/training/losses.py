@@ -5,7 +5,9 @@ Pose (positive samples only, DESIGN.md section 4):
             object diameter (so objects of any size weigh alike); R, R_hat allocentric.
   centroid  L1 on (gamma_x, gamma_y);   depth  L1 on gamma_z, a weighted mean: a sample weighs
             1 + z_hidden_weight * (1 - visib_fract), so that partly hidden objects, whose depth the
-            visible box tells least about, count more (0: the plain mean).
+            visible box tells least about, count more (0: the plain mean). The weighted sum is divided
+            by the weights' sum (z_norm = "weights": the hidden objects take weight from those in view)
+            or by the number of positives (z_norm = "positives": those in view keep theirs).
 Confidence (all samples): the target of class i is GT-Score_i = c_scale(IoU_3D(GT, prediction)) for
 the true class of a positive sample and 0 otherwise (other classes, wrong-class and background
 false positives). The paper writes the loss as -sum_i GT_i log s_i; alone, that term is minimised by
@@ -44,10 +46,13 @@ class LossConfig:
     n_points: int = 500
     conf_iou_power: float = 1.0  # c_scale(IoU) = IoU ** power
     z_hidden_weight: float = 0.0  # extra depth-loss weight of a sample per hidden fraction (1 - visib_fract)
+    z_norm: str = "weights"  # the weighted depth sum over: "weights" (their sum) or "positives" (their number)
 
     def __post_init__(self) -> None:
         if not self.z_hidden_weight >= 0.0:
             raise ValueError(f"loss z_hidden_weight must be >= 0, got {self.z_hidden_weight}")
+        if self.z_norm not in ("weights", "positives"):
+            raise ValueError(f"loss z_norm must be 'weights' or 'positives', got {self.z_norm!r}")
 
 
 class PoseLoss(nn.Module):
@@ -100,7 +105,8 @@ class PoseLoss(nn.Module):
         l_rot = (rot_min * pos).sum() / n_pos
         l_centroid = ((gamma[:, :2] - batch["gamma"][:, :2]).abs().sum(-1) * pos).sum() / n_pos
         w_z = pos * (1.0 + cfg.z_hidden_weight * (1.0 - batch["visib_fract"].float().clamp(0.0, 1.0)))
-        l_z = ((gamma[:, 2] - batch["gamma"][:, 2]).abs() * w_z).sum() / w_z.sum().clamp_min(1.0)
+        z_denominator = w_z.sum().clamp_min(1.0) if cfg.z_norm == "weights" else n_pos
+        l_z = ((gamma[:, 2] - batch["gamma"][:, 2]).abs() * w_z).sum() / z_denominator
 
         iou = self.box_ious(rot6d.detach(), gamma.detach(), batch, best_sym, input_size, z_mode, allocentric)
         conf_target = torch.zeros_like(logits)

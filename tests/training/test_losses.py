@@ -92,3 +92,25 @@ def test_the_depth_loss_weighs_hidden_objects_by_their_hidden_fraction(loss_and_
     assert p3["rot"] == p0["rot"] and p3["centroid"] == p0["centroid"]
     with pytest.raises(ValueError, match="z_hidden_weight must be >= 0"):
         LossConfig(z_hidden_weight=-1.0)
+
+
+def test_the_depth_loss_can_divide_its_weighted_sum_by_the_number_of_positives(loss_and_batch):
+    """z_norm = "positives": the weighted sum over the count of positives, so the objects in view keep the weight
+    they have in the plain mean and the hidden ones gain; with w = 0 both norms are the plain mean."""
+    plain, batch = loss_and_batch
+    g = torch.Generator().manual_seed(2)
+    gamma = batch["gamma"] + 0.1 * torch.randn(len(batch["R"]), 3, generator=g)
+    out = _output(matrix_to_rotation_6d(batch["R_target"]), gamma, len(plain.objects))
+    by_count = PoseLoss(plain.objects, LossConfig(n_points=64, z_hidden_weight=3.0, z_norm="positives"))
+    by_count0 = PoseLoss(plain.objects, LossConfig(n_points=64, z_norm="positives"))
+    pos = batch["positive"]
+    err = (gamma[:, 2] - batch["gamma"][:, 2]).abs().double()[pos]
+    w = 1.0 + 3.0 * (1.0 - batch["visib_fract"].double()[pos])
+    _, p0, _ = plain(out, batch, INPUT_SIZE, "sizp", True)
+    _, pc, _ = by_count(out, batch, INPUT_SIZE, "sizp", True)
+    _, pc0, _ = by_count0(out, batch, INPUT_SIZE, "sizp", True)
+    assert pc["z"] == pytest.approx(float((w * err).sum() / len(err)), rel=1e-5)
+    assert pc["z"] > p0["z"]
+    assert pc0["z"] == pytest.approx(p0["z"], rel=1e-6)
+    with pytest.raises(ValueError, match="z_norm must be 'weights' or 'positives'"):
+        LossConfig(z_norm="mean")
