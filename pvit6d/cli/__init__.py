@@ -24,6 +24,8 @@ COMMANDS: dict[str, tuple[str, str, str, str]] = {
               "pvit6d.synth.generate", "add_synth_arguments", "run_synth"),
     "train": ("train PViT-6D: pvit6d train CONFIG [--key=value ...]",
               "pvit6d.training.train", "add_train_arguments", "run_train"),
+    "average": ("one checkpoint whose weights are the mean of several trained from the same start",
+                "pvit6d.training.average", "add_average_arguments", "run_average"),
     "evaluate": ("predict and score every target of a BOP test split",
                  "pvit6d.evaluation.evaluate", "add_evaluate_arguments", "run_evaluate"),
     "calibrate": ("per-object confidence thresholds that keep a promised precision, stored with the model",
