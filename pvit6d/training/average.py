@@ -22,7 +22,7 @@ from pvit6d.models.pvit6d import PViT6D
 
 
 def _check_compatible(first: Checkpoint, other: Checkpoint) -> None:
-    for what, a, b in (("network config", first.sidecar["model"], other.sidecar["model"]),
+    for what, a, b in (("network config", first.config, other.config),
                        ("preprocessing", first.preprocessing, other.preprocessing),
                        ("objects", first.objects, other.objects)):
         if a != b:
@@ -34,7 +34,7 @@ def average_state(states: Sequence[dict[str, torch.Tensor]]) -> dict[str, torch.
     out = {}
     for key, first in states[0].items():
         if first.is_floating_point():
-            out[key] = torch.stack([s[key].double() for s in states]).mean(0).to(first.dtype)
+            out[key] = (sum(s[key].double() for s in states) / len(states)).to(first.dtype)
         else:
             out[key] = first.clone()
     return out
