@@ -228,12 +228,11 @@ def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
         differing = {k for k in before if before[k] != after[k]}
         continued = {"out_dir", "init_checkpoint", "data_epoch_offset"}  # every stage changes these
         # a stage may also change its schedule's length, how its crops are augmented, how its loss weighs
-        # the samples and which of the pretrained stem trains, and add training data (never drop any), never
-        # the network, the objects or the optimiser
+        # the samples, which of the pretrained stem trains and its training data (more images, or new renderings
+        # in place of old ones), never the network, the objects or the optimiser
         allowed = continued | {"epochs", "max_minutes", "max_steps", "augment", "loss", "train_dirs",
                                "stem_lr_scale", "stem_frozen_stages"}
         assert continued <= differing <= allowed, differing
-        assert set(before["train_dirs"]) <= set(after["train_dirs"])
         ran = before["epochs"]  # epochs the stage ran: all of them, or up to the one its max_steps cuts short
         if before["max_steps"]:
             ran = min(ran, math.ceil(before["max_steps"] / (before["epoch_size"] // before["batch_size"])))
