@@ -224,7 +224,15 @@ def _stage_chain(folder: Path) -> list[dict]:
 
 
 def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
-    for before, after in itertools.pairwise(stages):
+    """Each stage starts from the last epoch of the stage before it or, where that one was not kept (a dead end),
+    from the stage that one started from: its siblings share a start, so their figures compare."""
+    parents: list[int] = [-1]
+    for index, after in enumerate(stages[1:], start=1):
+        out_dirs = {stages[i]["out_dir"]: i for i in (index - 1, parents[index - 1]) if i >= 0}
+        start_dir = after["init_checkpoint"].rsplit("/", 1)[0]
+        assert start_dir in out_dirs, (after["out_dir"], after["init_checkpoint"], sorted(out_dirs))
+        before = stages[out_dirs[start_dir]]
+        parents.append(out_dirs[start_dir])
         differing = {k for k in before if before[k] != after[k]}
         continued = {"out_dir", "init_checkpoint", "data_epoch_offset"}  # every stage changes these
         # a stage may also change its schedule's length, how its crops are augmented, how its loss weighs
