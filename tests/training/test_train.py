@@ -1,7 +1,6 @@
 """Training pipeline tests on a mini-dataset rendered by the project's own synth (OSMesa)."""
 
 import dataclasses
-import itertools
 import json
 import math
 import os
