@@ -222,7 +222,7 @@ def _stage_chain(folder: Path) -> list[dict]:
     return [dataclasses.asdict(load_config(path, [])) for path in [folder / "default.toml"] + [p for _, p in numbered]]
 
 
-def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
+def _assert_each_stage_continues_the_one_before_or_its_start(stages: list[dict]) -> None:
     """Each stage starts from the last epoch of the stage before it or, where that one was not kept (a dead end),
     from the stage that one started from: its siblings share a start, so their figures compare."""
     parents: list[int] = [-1]
@@ -247,15 +247,15 @@ def _assert_each_stage_continues_the_one_before(stages: list[dict]) -> None:
         assert after["data_epoch_offset"] == before["data_epoch_offset"] + ran
 
 
-def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before():
+def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before_or_its_start():
     configs = REPO / "pvit6d" / "configs"
     scratch = _stage_chain(configs / "scratch")  # the previous default model's from-scratch chain
     assert len(scratch) >= 8
     assert scratch[0]["variant"] == "xs" and scratch[0]["abs_pos"] is True
-    _assert_each_stage_continues_the_one_before(scratch)
+    _assert_each_stage_continues_the_one_before_or_its_start(scratch)
     current = _stage_chain(configs)  # the bundled default model's chain
     assert current[0]["variant"] == "lite0" and current[0]["pretrained_stem"] is True
-    _assert_each_stage_continues_the_one_before(current)
+    _assert_each_stage_continues_the_one_before_or_its_start(current)
     budget = dataclasses.asdict(load_config(configs / "scratch_budget.toml", []))
     # the same-budget comparison: the scratch recipe for the default run's minutes, on the same data
     assert budget["max_minutes"] == current[0]["max_minutes"] > 0
