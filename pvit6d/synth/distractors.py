@@ -22,7 +22,9 @@ class DistractorShape:
     """A unit-size primitive centred at its origin.
 
     vertices (N, 3) float32 (split at sharp edges), normals (N, 3) float32, faces (F, 3) int32,
-    pattern (N,) float32 in [0.25, 1] multiplying the scene-chosen colour; radius = max |vertex|.
+    pattern (N,) float32 in [0.25, 1] multiplying the scene-chosen colour; radius = max |vertex|;
+    colours (N, 3) float32 linear RGB, where the shape has colours of its own (the mesh occluders of
+    `table_occluders`), used in place of the pattern.
     """
 
     name: str
@@ -31,6 +33,7 @@ class DistractorShape:
     faces: np.ndarray
     pattern: np.ndarray
     radius: float
+    colours: np.ndarray | None = None
 
 
 def _primitive(name: str, rng: np.random.Generator) -> trimesh.Trimesh:

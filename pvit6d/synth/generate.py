@@ -36,6 +36,7 @@ from pvit6d.synth.mesh_loading import ObjectModel, load_models
 from pvit6d.synth.options import LAYOUTS, STYLES, TABLE_FOOTPRINTS, SynthOptions, make_options, options_to_json
 from pvit6d.synth.scene_sampling import SceneSpec, sample_scene
 from pvit6d.synth.shifted_style import photo_background, sensor_degrade
+from pvit6d.synth.table_occluders import occluder_shapes
 from pvit6d.synth.tabletop import RestingPoses, resting_poses, sample_tabletop_scene
 
 SPLITS = ("train", "val", "test")
@@ -62,8 +63,9 @@ class _Worker:
         from pvit6d.synth.renderer import SceneRenderer
 
         pool = build_distractor_pool(DISTRACTOR_POOL_SIZE)
+        occluders = occluder_shapes(models) if options.occluders_per_image[1] > 0 else []
         renderer = SceneRenderer(
-            models, pool, options.camera.width, options.camera.height, options.max_instances_per_object
+            models, pool, options.camera.width, options.camera.height, options.max_instances_per_object, occluders
         )
         resting = [resting_poses(m.vertices) for m in models] if options.layout == "tabletop" else []
         return cls(models, pool, options, out_dir, split, seed, renderer, resting)
@@ -276,6 +278,13 @@ def add_synth_arguments(parser: argparse.ArgumentParser) -> None:
                         metavar=("A", "B"), help="tabletop: grouped objects lie within a normal of standard "
                         "deviation A x their footprint radius + B mm about the group's point (default "
                         f"{d.table_cluster_spread[0]} {d.table_cluster_spread[1]})")
+    parser.add_argument("--occluders-per-image", type=int, default=d.occluders_per_image, **pair,
+                        help="tabletop: copies of the object meshes standing in front of objects, hiding part "
+                             f"of them, never annotated (default {d.occluders_per_image[0]} "
+                             f"{d.occluders_per_image[1]})")
+    parser.add_argument("--occluder-size", type=float, default=d.occluder_size, **pair,
+                        help="tabletop: an occluder's diameter as a multiple of the hidden object's (default "
+                             f"{d.occluder_size[0]} {d.occluder_size[1]})")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing OUT_DIR/<split>")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
@@ -314,6 +323,8 @@ def run_synth(args: argparse.Namespace) -> int:
         "table_footprint": args.table_footprint,
         "table_cluster_spread": tuple(args.table_cluster_spread),
         "cluster_probability": args.cluster_probability,
+        "occluders_per_image": tuple(args.occluders_per_image),
+        "occluder_size": tuple(args.occluder_size),
         "overwrite": args.overwrite,
     }
     if args.camera is not None:

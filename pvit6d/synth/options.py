@@ -87,6 +87,10 @@ class SynthOptions:
     # Grouped objects (cluster_probability) stand around one table point, each drawn from a normal of standard
     # deviation a * its footprint radius + b mm about it: (a, b).
     table_cluster_spread: tuple[float, float] = (0.35, 60.0)
+    # Occluders made from the object meshes, standing between the camera and an object (table_occluders.py):
+    # how many per image, and their diameter as a multiple of the hidden object's.
+    occluders_per_image: tuple[int, int] = (0, 0)
+    occluder_size: tuple[float, float] = (0.7, 1.6)
 
     # Output.
     images_per_scene: int = 1000
@@ -141,6 +145,12 @@ class SynthOptions:
             raise InvalidSynthOptionError(
                 f"table_footprint must be one of {TABLE_FOOTPRINTS}, got {self.table_footprint!r}"
             )
+        if self.occluders_per_image[1] > 0 and self.layout != "tabletop":
+            raise InvalidSynthOptionError(
+                f"occluders_per_image {self.occluders_per_image} needs layout 'tabletop', got {self.layout!r}"
+            )
+        if self.occluder_size[0] <= 0:
+            raise InvalidSynthOptionError(f"occluder_size must be positive, got {self.occluder_size}")
         if self.table_tile_mm[0] <= 0:
             raise InvalidSynthOptionError(f"table_tile_mm must be positive, got {self.table_tile_mm}")
         if self.image_format not in IMAGE_FORMATS:

@@ -149,6 +149,7 @@ class SceneRenderer:
         width: int,
         height: int,
         max_instances_per_object: int = 1,
+        occluders: Sequence[DistractorShape] = (),
     ) -> None:
         self.width, self.height = int(width), int(height)
         try:
@@ -184,10 +185,10 @@ class SceneRenderer:
             self._object_nodes.append(slots)
         self._hull_points: dict[int, np.ndarray] = {}  # per mesh, once it first casts a shadow: its hull's vertices
         self._distractors = list(distractors)
-        self._distractor_nodes = []
-        for shape in self._distractors:
-            grey = np.repeat(shape.pattern[:, None], 3, 1)
-            colours = np.concatenate([grey, np.ones((len(grey), 1))], 1).astype(np.float32)
+        self._distractor_nodes = []  # the primitives, then the mesh occluders
+        for shape in [*self._distractors, *occluders]:
+            rgb = np.repeat(shape.pattern[:, None], 3, 1) if shape.colours is None else shape.colours
+            colours = np.concatenate([rgb, np.ones((len(rgb), 1))], 1).astype(np.float32)
             mesh = _make_mesh(shape.vertices, shape.normals, colours, shape.faces, closed=False)
             self._distractor_nodes.append(self._scene.add(mesh, pose=np.eye(4)))
 
@@ -217,8 +218,17 @@ class SceneRenderer:
             material.roughnessFactor = placement.roughness
             object_nodes.append(node)
         distractor_nodes = []
-        for placement in spec.distractors:
-            node = self._distractor_nodes[placement.pool_index]
+        first_occluder = len(self._distractors)
+        placements = [(p.pool_index, p) for p in spec.distractors]
+        placements += [(first_occluder + p.pool_index, p) for p in spec.occluders]
+        held = len(self._distractor_nodes) - first_occluder
+        if any(not 0 <= p.pool_index < held for p in spec.occluders):
+            raise ValueError(
+                f"the scene places occluders {[p.pool_index for p in spec.occluders]}, but the renderer holds "
+                f"{held} occluder meshes (one per model; pass occluders=occluder_shapes(models))"
+            )
+        for node_index, placement in placements:
+            node = self._distractor_nodes[node_index]
             self._scene.set_pose(node, _pose(placement.R, placement.t, placement.scale))
             node.mesh.is_visible = True
             material = node.mesh.primitives[0].material

@@ -88,6 +88,7 @@ class SceneSpec:
     lights: tuple[Light, ...]
     ambient: np.ndarray  # (3,)
     table: TablePlacement | None = None  # the support plane of a table-top scene
+    occluders: tuple[DistractorPlacement, ...] = ()  # mesh occluders; pool_index = model index (table_occluders)
 
 
 def view_rotation(t: np.ndarray) -> np.ndarray:

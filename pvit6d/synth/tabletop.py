@@ -38,6 +38,7 @@ from pvit6d.synth.scene_sampling import (
     _object_look,
     _sample_spot_lights,
 )
+from pvit6d.synth.table_occluders import sample_table_occluders
 
 MAX_RESTING_POSES = 8
 MIN_RESTING_PROBABILITY = 0.02
@@ -210,6 +211,11 @@ def sample_tabletop_scene(
             outlines.append(outline)
         objects.append(ObjectPlacement(model_index, slot, R_ct @ R_to, t, *_object_look(rng, options)))
 
+    occluders = ()
+    if options.occluders_per_image[1] > 0:  # no draws without occluders: those scenes keep their bytes
+        targets = [(o.model_index, xy, r) for o, (xy, r) in zip(objects, placed, strict=True)]
+        occluders = sample_table_occluders(rng, R_ct, t_ct, targets, resting, [2.0 * r for r in radii], placed,
+                                           options.occluders_per_image, options.occluder_size)
     distractors = _table_distractors(rng, camera, R_ct, t_ct, distractor_half_extents, options, placed)
     depth = float(np.mean([o.t[2] for o in objects])) if objects else distance
     lights = _sample_spot_lights(rng, options, depth) if options.style == "shifted" else _overhead_lights(
@@ -223,7 +229,7 @@ def sample_tabletop_scene(
         size_mm=TABLE_TILES * tile,
         colour_factor=rng.uniform(0.6, 1.2) * (1.0 + rng.uniform(-0.1, 0.1, 3)),
     )
-    return SceneSpec(camera, tuple(objects), distractors, lights, ambient, table)
+    return SceneSpec(camera, tuple(objects), distractors, lights, ambient, table, occluders)
 
 
 def _table_distractors(
