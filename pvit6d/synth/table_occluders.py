@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -22,7 +22,6 @@ from pvit6d.synth.table_shading import srgb_to_linear
 
 if TYPE_CHECKING:
     from pvit6d.synth.mesh_loading import ObjectModel
-    from pvit6d.synth.tabletop import RestingPoses
 
 OWN_COLOUR_PROBABILITY = 0.5  # otherwise tinted by a random colour
 PLACEMENT_TRIES = 10
@@ -57,7 +56,7 @@ def sample_table_occluders(
     R_ct: np.ndarray,
     t_ct: np.ndarray,
     targets: Sequence[tuple[int, np.ndarray, float]],
-    resting: Sequence[RestingPoses],
+    resting: Sequence[Any],
     diameters: Sequence[float],
     placed: list[tuple[np.ndarray, float]],
     count_range: tuple[int, int],
@@ -66,7 +65,8 @@ def sample_table_occluders(
     """Occluders for one table-top scene; `pool_index` is the model index of the mesh used.
 
     R_ct (3, 3), t_ct (3,) mm: table-to-camera pose; targets: (model index, table xy (2,) mm, footprint radius
-    mm) of each placed object; resting / diameters (mm): per model; placed: (table xy, footprint radius) of
+    mm) of each placed object; resting (`tabletop.RestingPoses`, not imported: tabletop imports this module) /
+    diameters (mm): per model; placed: (table xy, footprint radius) of
     everything on the table, extended with each occluder placed. An occluder picks a target, stands on the table
     between it and the camera (TARGET_GAP from it, shifted sideways by up to 0.8 of their radii), in one of its
     model's stable poses turned about the vertical, at `size_range` times the target's diameter; at most one
