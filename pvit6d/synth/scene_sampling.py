@@ -125,6 +125,12 @@ def rotation_from_view_angles(azimuth: float, elevation: float, inplane: float) 
     return R_roll @ R_look
 
 
+def rotation_about_z(angle: float) -> np.ndarray:
+    """Rotation (3, 3) by `angle` radians about the z axis (a turn about a table's normal)."""
+    c, s = math.cos(angle), math.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 def random_rotation(rng: np.random.Generator) -> np.ndarray:
     """Uniformly distributed rotation (3, 3) from a normalised Gaussian quaternion (w, x, y, z)."""
     q = rng.normal(size=4)

@@ -17,7 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from pvit6d.synth.distractors import DistractorShape
-from pvit6d.synth.scene_sampling import MIN_CLEARANCE_MM, DistractorPlacement, _hsv_to_rgb
+from pvit6d.synth.scene_sampling import MIN_CLEARANCE_MM, DistractorPlacement, _hsv_to_rgb, rotation_about_z
 from pvit6d.synth.table_shading import srgb_to_linear
 
 if TYPE_CHECKING:
@@ -65,12 +65,12 @@ def sample_table_occluders(
     """Occluders for one table-top scene; `pool_index` is the model index of the mesh used.
 
     R_ct (3, 3), t_ct (3,) mm: table-to-camera pose; targets: (model index, table xy (2,) mm, footprint radius
-    mm) of each placed object; resting (`tabletop.RestingPoses`, not imported: tabletop imports this module) /
-    diameters (mm): per model; placed: (table xy, footprint radius) of
-    everything on the table, extended with each occluder placed. An occluder picks a target, stands on the table
-    between it and the camera (TARGET_GAP from it, shifted sideways by up to 0.8 of their radii), in one of its
-    model's stable poses turned about the vertical, at `size_range` times the target's diameter; at most one
-    copy of each model per image.
+    mm) of each placed object, in the order of the first entries of `placed`; resting (`tabletop.RestingPoses`,
+    not imported: tabletop imports this module) / diameters (mm): per model; placed: (table xy, footprint
+    radius) of everything on the table, extended with each occluder placed. An occluder picks a target, stands
+    on the table between it and the camera (TARGET_GAP from it, shifted sideways by up to 0.8 of their radii),
+    in one of its model's stable poses turned about the vertical, at `size_range` times the target's diameter;
+    at most one copy of each model per image.
     """
     if not targets:
         return ()
@@ -79,7 +79,8 @@ def sample_table_occluders(
     used: set[int] = set()
     out = []
     for _ in range(count):
-        target_model, target_xy, target_r = targets[int(rng.integers(len(targets)))]
+        target = int(rng.integers(len(targets)))
+        target_model, target_xy, target_r = targets[target]
         free_models = [m for m in range(len(resting)) if m not in used]
         others = [m for m in free_models if m != target_model] or free_models
         model = others[int(rng.integers(len(others)))]
@@ -94,14 +95,12 @@ def sample_table_occluders(
         for _ in range(PLACEMENT_TRIES):
             xy = target_xy + towards * reach * rng.uniform(*TARGET_GAP) + aside * reach * rng.uniform(-0.8, 0.8)
             if np.linalg.norm(xy - target_xy) >= TARGET_GAP[0] * reach and all(
-                np.linalg.norm(xy - q) >= r + radius for q, r in placed if q is not target_xy
+                np.linalg.norm(xy - q) >= r + radius for j, (q, r) in enumerate(placed) if j != target
             ):
                 break
         else:
             continue
-        angle = rng.uniform(0.0, 2.0 * math.pi)
-        c, s = math.cos(angle), math.sin(angle)
-        turn = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        turn = rotation_about_z(rng.uniform(0.0, 2.0 * math.pi))
         t = R_ct @ np.array([xy[0], xy[1], float(poses.heights[k]) * scale]) + t_ct
         if t[2] < diameters[model] * scale / 2 + MIN_CLEARANCE_MM:
             continue

@@ -37,6 +37,7 @@ from pvit6d.synth.scene_sampling import (
     _hsv_to_rgb,
     _object_look,
     _sample_spot_lights,
+    rotation_about_z,
 )
 from pvit6d.synth.table_occluders import sample_table_occluders
 
@@ -103,11 +104,6 @@ def _slide_free(shape: np.ndarray, xy: np.ndarray, direction: float | None,
         if not any(outlines_overlap(moved, other) for other in others):
             return at
     return None
-
-
-def _rot_z(angle: float) -> np.ndarray:
-    c, s = math.cos(angle), math.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
 def table_camera(
@@ -188,7 +184,7 @@ def sample_tabletop_scene(
                 continue
             xy, footprint = point[:2], float(poses.footprints[k])
             if by_outline:
-                turn = _rot_z(rng.uniform(0.0, 2.0 * math.pi))
+                turn = rotation_about_z(rng.uniform(0.0, 2.0 * math.pi))
                 shape = poses.outlines[k] @ turn[:2, :2].T.astype(np.float32)
                 # a grouped object slides away from the group's point until it touches the others
                 direction = rng.uniform(0.0, 2.0 * math.pi) if cluster is not None else None
@@ -198,7 +194,7 @@ def sample_tabletop_scene(
                     xy, outline = at, shape + at.astype(np.float32)
             else:
                 free = all(np.linalg.norm(xy - q) >= options.separation * (footprint + r) for q, r in placed)
-                turn = _rot_z(rng.uniform(0.0, 2.0 * math.pi)) if free else None
+                turn = rotation_about_z(rng.uniform(0.0, 2.0 * math.pi)) if free else None
             if free:
                 R_to = turn @ poses.rotations[k]
                 t = R_ct @ np.array([xy[0], xy[1], poses.heights[k]]) + t_ct
@@ -257,7 +253,7 @@ def _table_distractors(
         else:
             continue
         placed.append((point[:2], footprint))
-        R_tw = _rot_z(rng.uniform(0.0, 2.0 * math.pi))
+        R_tw = rotation_about_z(rng.uniform(0.0, 2.0 * math.pi))
         out.append(
             DistractorPlacement(
                 pool_index=int(pool_index),

@@ -20,6 +20,22 @@ def demo_models_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return write_demo_objects(tmp_path_factory.mktemp("demo_models"))
 
 
+def dataset_files(root: Path) -> dict[str, bytes]:
+    """Every file under a rendered dataset folder, by its path relative to it."""
+    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def render_with_one_and_two_workers(models_dir: Path, out: Path, seed: int, **options) -> list[Path]:
+    """The same 3-image test split rendered in one process (out/one) and with two workers (out/two)."""
+    from pvit6d.synth.generate import generate_dataset
+
+    return [
+        generate_dataset([models_dir], out / name, images=3, split="test", seed=seed, workers=workers,
+                         progress=False, **options)
+        for name, workers in (("one", 1), ("two", 2))
+    ]
+
+
 def write_mesh_model(folder: Path, obj_id: int, mesh: trimesh.Trimesh, colour=(200, 60, 40), **info) -> Path:
     """Write `mesh` (mm) as obj_<id>.ply into `folder` and add it to models_info.json there."""
     folder.mkdir(parents=True, exist_ok=True)

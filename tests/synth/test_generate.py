@@ -13,13 +13,11 @@ from pvit6d.synth.bop_writer import OutputExistsError
 from pvit6d.synth.generate import generate_dataset
 from pvit6d.synth.mesh_loading import DuplicateObjectIdError
 
+from .conftest import dataset_files
+
 pytestmark = pytest.mark.render
 IMAGES = 6
 OPTIONS = {"images_per_scene": 4, "objects_per_image": (2, 4), "distractors_per_image": (1, 3)}
-
-
-def _files(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 @pytest.fixture(scope="module")
@@ -42,11 +40,11 @@ def datasets(demo_models_dir: Path, tmp_path_factory: pytest.TempPathFactory) ->
 
 
 def test_same_seed_same_bytes_for_any_worker_count(datasets: dict[str, Path]) -> None:
-    one, two = _files(datasets["one"]), _files(datasets["two"])
+    one, two = dataset_files(datasets["one"]), dataset_files(datasets["two"])
     assert sorted(one) == sorted(two)
     differing = [name for name in one if one[name] != two[name]]
     assert differing == []
-    other = _files(datasets["other_seed"])
+    other = dataset_files(datasets["other_seed"])
     assert other["test/000000/scene_gt.json"] != one["test/000000/scene_gt.json"]
 
 

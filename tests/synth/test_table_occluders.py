@@ -10,9 +10,10 @@ import numpy as np
 import pytest
 import trimesh
 
-from pvit6d.synth.generate import generate_dataset
 from pvit6d.synth.options import InvalidSynthOptionError, make_options
 from pvit6d.synth.tabletop import resting_poses, sample_tabletop_scene, table_camera
+
+from .conftest import dataset_files, render_with_one_and_two_workers
 
 BOX = trimesh.creation.box(extents=(100.0, 60.0, 20.0))
 TALL = trimesh.creation.box(extents=(40.0, 40.0, 160.0))
@@ -124,12 +125,7 @@ def test_an_occluder_hides_the_object_behind_it_and_is_not_annotated(tmp_path: P
 @pytest.mark.render
 def test_rendered_scenes_with_occluders_are_deterministic(demo_models_dir: Path, tmp_path: Path) -> None:
     options = {"layout": "tabletop", "objects_per_image": (3, 4), "occluders_per_image": (2, 3)}
-    roots = [
-        generate_dataset([demo_models_dir], tmp_path / name, images=3, split="test", seed=7, workers=workers,
-                         progress=False, **options)
-        for name, workers in (("one", 1), ("two", 2))
-    ]
-    files = [{p.relative_to(r): p.read_bytes() for p in sorted(r.rglob("*")) if p.is_file()} for r in roots]
-    assert files[0] == files[1]
+    roots = render_with_one_and_two_workers(demo_models_dir, tmp_path, seed=7, **options)
+    assert dataset_files(roots[0]) == dataset_files(roots[1])
     info = json.loads((roots[0] / "synth_test.json").read_text())
     assert info["options"]["occluders_per_image"] == [2, 3]
