@@ -302,8 +302,10 @@ class PoseEstimator:
         R, t = decode_poses(rot6d, gamma, geometry, self.input_size, self._z_mode, self._allocentric)
         R, t, scores = self._combine_views(R, t, torch.sigmoid(out.conf_logits.float()).cpu(), counts, obj_index)
         fit = torch.tensor([r.box_fit for r in rois]).nonzero()[:, 0]
-        if len(fit):
-            R[fit], t[fit] = self._fit_to_boxes(R[fit], t[fit], cam_K[fit], [rois[k] for k in fit], obj_index[fit])
+        if len(fit):  # the whole box, where the network has the amodal head, from each RoI's first (plain) view
+            amodal = None if out.amodal is None else out.amodal.float().cpu()[(torch.cumsum(counts, 0) - counts)[fit]]
+            R[fit], t[fit] = self._fit_to_boxes(R[fit], t[fit], cam_K[fit], [rois[k] for k in fit], obj_index[fit],
+                                                amodal)
         q = matrix_to_quaternion(R)
         best = scores.argmax(dim=1)
         results = []
@@ -354,10 +356,11 @@ class PoseEstimator:
 
     def _fit_to_boxes(
         self, R: torch.Tensor, t: torch.Tensor, cam_K: torch.Tensor, rois: Sequence[RoIInput],
-        obj_index: torch.Tensor,
+        obj_index: torch.Tensor, amodal: torch.Tensor | None = None,
     ) -> tuple[torch.Tensor, torch.Tensor]:
-        """The box fit of R (B, 3, 3), t (B, 3) mm with the RoIs' cam_K (B, 3, 3) and class indices (B,) on
-        the CPU; an allocentric rotation turns with the new t."""
+        """The box fit of R (B, 3, 3), t (B, 3) mm with the RoIs' cam_K (B, 3, 3), class indices (B,) and, from
+        a network with the amodal head, the predicted extensions to the whole box (B, 4), on the CPU; an
+        allocentric rotation turns with the new t."""
         t_fit = fit_translation_to_box(
             R, t,
             cam_K=cam_K,
@@ -366,6 +369,7 @@ class PoseEstimator:
             points=self._hull[obj_index],
             valid=self._hull_valid[obj_index],
             fit=self._box_fit_params,
+            amodal=amodal,
         )
         if self._allocentric:  # the network saw the object's appearance, which moves with its ray
             R = allocentric_to_egocentric(egocentric_to_allocentric(R, t), t_fit)

@@ -148,6 +148,28 @@ def test_the_box_fit_moves_the_network_translation_onto_its_box(estimator, image
         assert ratio.min() == pytest.approx(1.0, abs=0.05) and ratio.max() >= 0.95
 
 
+def test_a_network_with_the_amodal_head_fits_its_poses_to_the_whole_boxes_it_predicts(tmp_path, image):
+    """The head set to say "the object reaches half the box's width past its right side and a quarter of its
+    height below": at full weight the projection fills that whole box, not the visible one."""
+    from pvit6d.geometry.box_fit import BoxFit
+
+    write_models(tmp_path / "models")
+    registry = ObjectRegistry.from_models_dir(tmp_path / "models")
+    torch.manual_seed(0)
+    model = create_model("xxs", len(registry), amodal_head=True)
+    with torch.no_grad():
+        model.amodal_head[-1].weight.zero_()
+        model.amodal_head[-1].bias.copy_(torch.tensor([0.0, 0.0, 0.5, 0.25]))
+    save_checkpoint(tmp_path / "ckpt", model, registry.to_metadata())
+    full = PoseEstimator.from_checkpoint(tmp_path / "ckpt", device="cpu", precision="fp32",
+                                         box_fit=BoxFit(weight=1.0, aspect_tolerance=1e6))
+    dets = [Detection(1, (100.0, 120.0, 60.0, 40.0)), Detection(2, (300.0, 200.0, 50.0, 70.0))]
+    for views in (1, 3):
+        for pose, d in zip(full.estimate(image, K, dets, views=views)[0], dets, strict=True):
+            ratio = _projected_size(full, pose) / (np.array(d.bbox[2:]) * np.array([1.5, 1.25]))
+            assert ratio.min() == pytest.approx(1.0, abs=0.05) and ratio.max() >= 0.95
+
+
 def test_objects_saved_without_hull_points_are_left_as_the_network_put_them(tmp_path, image):
     write_models(tmp_path / "models")
     registry = ObjectRegistry.from_models_dir(tmp_path / "models")

@@ -156,6 +156,7 @@ class RoiDataset(Dataset):
             before = bbox
             image, bbox = occlude_box_edge(image, bbox, np.asarray(others, np.float64), cfg.aug, rng)
             visib_fract *= float(bbox[2] * bbox[3] / max(before[2] * before[3], 1e-9))
+        amodal = amodal_extension(bbox, info.bbox_obj, W, H)
         if cfg.augment:
             bbox = jitter_box(bbox, cfg.aug, rng)
         center, side = roi_from_bbox(bbox, cfg.roi_scale)
@@ -188,8 +189,29 @@ class RoiDataset(Dataset):
             "focal": torch.tensor(focal, dtype=torch.float64),
             "diameter": torch.tensor(diameter, dtype=torch.float64),
             "visib_fract": torch.tensor(visib_fract, dtype=torch.float32),
+            "amodal": torch.from_numpy(amodal).float(),
             "key": torch.tensor([inst.split, inst.scene_id, inst.im_id, inst.gt_index]),
         }
+
+
+AMODAL_MAX = 3.0
+"""Cap of the amodal target per side, in visible box sides (an object 10 % visible along an axis reaches 9)."""
+
+
+def amodal_extension(bbox_visib: np.ndarray, bbox_obj: np.ndarray, W: int, H: int) -> np.ndarray:
+    """(4,) per side (left, top, right, bottom) how far the object's whole box, cut to the W x H image, reaches
+    past its visible box, in units of the visible box's width (left, right) or height (top, bottom); 0 where it
+    does not (or the boxes are missing), at most AMODAL_MAX. Boxes x, y, w, h px."""
+    x, y, w, h = (float(v) for v in bbox_visib)
+    ox, oy, ow, oh = (float(v) for v in bbox_obj)
+    if w <= 0 or h <= 0 or ow <= 0 or oh <= 0:
+        return np.zeros(4)
+    lo = np.array([max(ox, 0.0), max(oy, 0.0)])
+    hi = np.array([min(ox + ow, float(W)), min(oy + oh, float(H))])
+    size = np.array([w, h])
+    before = (np.array([x, y]) - lo) / size
+    after = (hi - np.array([x + w, y + h])) / size
+    return np.clip(np.concatenate([before, after]), 0.0, AMODAL_MAX)
 
 
 def _index_images(scene_path: Path) -> dict[str, Path]:

@@ -19,6 +19,11 @@ RoI, with the network's pose (R, t):
    else pushed by the part of the box that sticks out on a side not cut by the border.
 5. t is back-projected from the new centre and depth; the caller turns an allocentric rotation with it.
 
+A network with the amodal head also predicts, per side, how far the object's whole projected box reaches
+past the visible box (PViT6DOutput.amodal). Given those extensions, steps 1-4 fit the projection to that
+whole box, cut to the image, instead of the visible one (which sides the image border cuts is still read
+from the visible box): occlusion then no longer passes for distance.
+
 The defaults (weight 0.7, aspect_tolerance 0.15) were chosen on renderings with new seeds (not the
 held-out test sets, not the real images); TRAINING.md has the figures, with loose (jittered) boxes too,
 where the fit helps less or hurts.
@@ -63,12 +68,15 @@ def fit_translation_to_box(
     points: torch.Tensor,
     valid: torch.Tensor,
     fit: BoxFit = DEFAULT_BOX_FIT,
+    amodal: torch.Tensor | None = None,
 ) -> torch.Tensor:
     """The refined translation (B, 3) mm, float64 (see the module docstring).
 
-    R (B, 3, 3) model -> camera; t (B, 3) mm; cam_K (B, 3, 3) px; bbox (B, 4) x, y, w, h px;
+    R (B, 3, 3) model -> camera; t (B, 3) mm; cam_K (B, 3, 3) px; bbox (B, 4) x, y, w, h px, the visible box;
     image_size (B, 2) width, height px; points (B, N, 3) mm, model frame (hull_points, padded);
-    valid (B, N) bool, False for padding. A RoI without any valid point keeps its t.
+    valid (B, N) bool, False for padding; amodal (B, 4) or None: the extensions of the visible box to the
+    whole one (left, top, right, bottom, in visible widths or heights; negative values count as 0). A RoI
+    without any valid point keeps its t.
     """
     R, t, cam_K, bbox, image_size, points = (
         x.to(torch.float64) for x in (R, t, cam_K, bbox, image_size, points)
@@ -86,6 +94,11 @@ def fit_translation_to_box(
     cut_lo = box_lo <= BORDER_PX
     cut_hi = box_hi >= image_size - BORDER_PX
     cut = cut_lo | cut_hi  # (B, 2)
+    if amodal is not None:  # fit to the whole box instead, cut to the image
+        ext = amodal.to(torch.float64).clamp_min(0.0)
+        box_lo = torch.maximum(box_lo - ext[:, :2] * box_size, torch.zeros_like(box_lo))
+        box_hi = torch.minimum(box_hi + ext[:, 2:] * box_size, image_size)
+        box_size = box_hi - box_lo
     has_points = valid.any(1)
     k_axis = torch.where(cut | ~has_points[:, None], inf, (hi - lo) / box_size)
     k = k_axis.amin(1)

@@ -10,6 +10,9 @@ Heads (3-layer MLPs) read the final tokens:
   translation token -> (gamma_x, gamma_y, gamma_z): SITP offsets and the depth encoding `z_mode`
   SCIT              -> one confidence logit per class; sigmoid(logit) is the pose confidence, and
                        the argmax over classes refines the detector's class.
+With `amodal_head`, a fourth head on the translation token predicts how far the object's whole projected
+box reaches past its visible box, per side (`PViT6DOutput.amodal`): what the box fit needs to tell an
+object that is hidden in part from one that is far away (geometry/box_fit.py).
 `forward` returns the raw head outputs; `pvit6d.models.decode.decode_poses` turns them into R, t.
 """
 
@@ -45,6 +48,7 @@ class PViT6DConfig:
     head_hidden: int = 256
     drop_path_rate: float = 0.1
     abs_pos: bool = False  # absolute position embedding of the patch tokens (for training from scratch)
+    amodal_head: bool = False  # predict the whole (amodal) box from the visible one (PViT6DOutput.amodal)
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -74,6 +78,9 @@ class PViT6DOutput(NamedTuple):
     rot6d: torch.Tensor  # (B, 6) first two columns of the (allocentric) rotation, not yet orthonormal
     gamma: torch.Tensor  # (B, 3) gamma_x, gamma_y (SITP) and gamma_z (per config.z_mode)
     conf_logits: torch.Tensor  # (B, num_objects) confidence logits, one per class
+    # (B, 4) with the amodal head, else None: per side (left, top, right, bottom) how far the object's whole
+    # projected box reaches past its visible box, in units of the visible box's width (left, right) or height
+    amodal: torch.Tensor | None = None
 
 
 def _mlp(dim_in: int, hidden: int, dim_out: int) -> nn.Sequential:
@@ -103,13 +110,15 @@ class PViT6D(nn.Module):
         self.rot_head = _mlp(dim, config.head_hidden, 6)
         self.trans_head = _mlp(dim, config.head_hidden, 3)
         self.conf_head = _mlp(dim, config.head_hidden, config.num_objects)
+        self.amodal_head = _mlp(dim, config.head_hidden, 4) if config.amodal_head else None
         self._init_weights()
 
     def _init_weights(self) -> None:
         for table in (self.rot_embed, self.trans_embed):
             nn.init.trunc_normal_(table.weight, std=0.02)
         nn.init.trunc_normal_(self.scit, std=0.02)
-        for head in (self.rot_head, self.trans_head, self.conf_head):
+        heads = [self.rot_head, self.trans_head, self.conf_head] + ([self.amodal_head] if self.amodal_head else [])
+        for head in heads:
             for layer in head:
                 if isinstance(layer, nn.Linear):
                     nn.init.trunc_normal_(layer.weight, std=0.02)
@@ -132,7 +141,8 @@ class PViT6D(nn.Module):
     def forward(self, images: torch.Tensor, obj_index: torch.Tensor) -> PViT6DOutput:
         tokens = self.backbone.forward_features(images, prefix_tokens=self.prefix_tokens(obj_index).to(images.dtype))
         rot_tok, trans_tok, scit_tok = tokens[:, 0], tokens[:, 1], tokens[:, 2]
-        return PViT6DOutput(self.rot_head(rot_tok), self.trans_head(trans_tok), self.conf_head(scit_tok))
+        amodal = None if self.amodal_head is None else self.amodal_head(trans_tok)
+        return PViT6DOutput(self.rot_head(rot_tok), self.trans_head(trans_tok), self.conf_head(scit_tok), amodal)
 
 
 def create_model(variant: str, num_objects: int, **overrides: Any) -> PViT6D:

@@ -8,6 +8,8 @@ Pose (positive samples only, DESIGN.md section 4):
             visible box tells least about, count more (0: the plain mean). The weighted sum is divided
             by the weights' sum (z_norm = "weights": the hidden objects take weight from those in view)
             or by the number of positives (z_norm = "positives": those in view keep theirs).
+Amodal box (positive samples, networks with the amodal head only): L1 on the four extensions of the
+visible box to the object's whole box (data/dataset.py, amodal_extension), weighted by w_amodal.
 Confidence (all samples): the target of class i is GT-Score_i = c_scale(IoU_3D(GT, prediction)) for
 the true class of a positive sample and 0 otherwise (other classes, wrong-class and background
 false positives). The paper writes the loss as -sum_i GT_i log s_i; alone, that term is minimised by
@@ -43,6 +45,7 @@ class LossConfig:
     w_centroid: float = 1.0
     w_z: float = 1.0
     w_conf: float = 1.0
+    w_amodal: float = 1.0
     n_points: int = 500
     conf_iou_power: float = 1.0  # c_scale(IoU) = IoU ** power
     z_hidden_weight: float = 0.0  # extra depth-loss weight of a sample per hidden fraction (1 - visib_fract)
@@ -115,8 +118,12 @@ class PoseLoss(nn.Module):
         l_conf = F.binary_cross_entropy_with_logits(logits, conf_target, reduction="sum") / logits.shape[0]
 
         total = cfg.w_rot * l_rot + cfg.w_centroid * l_centroid + cfg.w_z * l_z + cfg.w_conf * l_conf
-        parts = {k: float(v.detach()) for k, v in
-                 (("loss", total), ("rot", l_rot), ("centroid", l_centroid), ("z", l_z), ("conf", l_conf))}
+        named = [("rot", l_rot), ("centroid", l_centroid), ("z", l_z), ("conf", l_conf)]
+        if out.amodal is not None:
+            l_amodal = ((out.amodal.float() - batch["amodal"]).abs().sum(-1) * pos).sum() / n_pos
+            total = total + cfg.w_amodal * l_amodal
+            named.append(("amodal", l_amodal))
+        parts = {k: float(v.detach()) for k, v in [("loss", total), *named]}
         return total, parts, {"iou": iou, "conf_target": conf_target}
 
     @torch.no_grad()

@@ -86,6 +86,7 @@ def model_config(cfg: TrainConfig, num_objects: int) -> PViT6DConfig:
         variant=cfg.variant, num_objects=num_objects, scca=cfg.scca, z_mode=cfg.z_mode,
         allocentric=cfg.allocentric, input_size=cfg.input_size or VARIANTS[cfg.variant].img_size,
         head_hidden=cfg.head_hidden, drop_path_rate=cfg.drop_path_rate, abs_pos=cfg.abs_pos,
+        amodal_head=cfg.amodal_head,
     )
 
 
@@ -217,12 +218,16 @@ def load_init_checkpoint(model: PViT6D, path: str, objects: list[dict[str, Any]]
 
     The checkpoint must describe the same network (PViT6DConfig, drop_path_rate aside: it is a training
     choice) and the same objects in the same class order; anything else is an error that names the difference.
+    One exception: a network with the amodal head may start from one without it; that head alone starts
+    from its initialisation.
     """
     from pvit6d.models.checkpoint import load_checkpoint
 
     ckpt = load_checkpoint(path)
-    mine = {k: v for k, v in dataclasses.asdict(model.config).items() if k != "drop_path_rate"}
-    theirs = {k: v for k, v in dataclasses.asdict(ckpt.config).items() if k != "drop_path_rate"}
+    adds_head = model.config.amodal_head and not ckpt.config.amodal_head
+    ignored = {"drop_path_rate"} | ({"amodal_head"} if adds_head else set())
+    mine = {k: v for k, v in dataclasses.asdict(model.config).items() if k not in ignored}
+    theirs = {k: v for k, v in dataclasses.asdict(ckpt.config).items() if k not in ignored}
     if mine != theirs:
         diff = {k: (theirs.get(k), mine.get(k)) for k in mine if mine[k] != theirs.get(k)}
         raise ValueError(f"init_checkpoint {path}: its network differs from this config's "
@@ -231,7 +236,10 @@ def load_init_checkpoint(model: PViT6D, path: str, objects: list[dict[str, Any]]
     if ids != wanted:
         raise ValueError(f"init_checkpoint {path}: its objects {ids} are not this config's {wanted} (same ids, "
                          "same order)")
-    model.load_state_dict(ckpt.model.state_dict(), strict=True)
+    missing, unexpected = model.load_state_dict(ckpt.model.state_dict(), strict=not adds_head)
+    if adds_head and (unexpected or any(not k.startswith("amodal_head.") for k in missing)):
+        raise ValueError(f"init_checkpoint {path}: weights that do not fit beside the new amodal head: "
+                         f"missing {missing[:5]}, unexpected {unexpected[:5]}")
 
 
 def load_init_weights(model: PViT6D, path: str) -> None:
@@ -267,10 +275,11 @@ def _autocast(device: torch.device, dtype: torch.dtype) -> Any:
 @torch.no_grad()
 def validate(model: PViT6D, loss_fn: PoseLoss, loader: DataLoader, registry: ObjectRegistry, device: torch.device,
              dtype: torch.dtype, world: int) -> dict[str, float]:
-    """Validation loss, ADD(-S) recall at 0.1 d and mean 3D IoU over positive samples."""
+    """Validation loss, ADD(-S) recall at 0.1 d and mean 3D IoU over positive samples (and, with the amodal
+    head, its mean L1 error per side, in visible box sides)."""
     model.eval()
     cfg = model.config
-    sums = torch.zeros(5, dtype=torch.float64)  # loss, n_batches, successes, n_pos, iou
+    sums = torch.zeros(6, dtype=torch.float64)  # loss, n_batches, successes, n_pos, iou, amodal L1
     for batch in loader:
         batch = _to(batch, device)
         with _autocast(device, dtype):
@@ -288,12 +297,17 @@ def validate(model: PViT6D, loss_fn: PoseLoss, loader: DataLoader, registry: Obj
             sums[2] += float(err < RECALL_DIAMETER_FRACTION * obj.diameter)
             sums[3] += 1
             sums[4] += float(extra["iou"][b])
+            if out.amodal is not None:
+                sums[5] += float((out.amodal[b].float().cpu() - batch["amodal"][b].cpu()).abs().mean())
     if world > 1:
         dist.all_reduce(sums)
     model.train()
     n_pos = max(float(sums[3]), 1.0)
-    return {"val_loss": float(sums[0] / max(float(sums[1]), 1.0)), "val_add_s_recall": float(100 * sums[2] / n_pos),
-            "val_iou": float(sums[4] / n_pos), "val_positives": int(sums[3])}
+    metrics = {"val_loss": float(sums[0] / max(float(sums[1]), 1.0)), "val_add_s_recall": float(100 * sums[2] / n_pos),
+               "val_iou": float(sums[4] / n_pos), "val_positives": int(sums[3])}
+    if cfg.amodal_head:
+        metrics["val_amodal_l1"] = float(sums[5] / n_pos)
+    return metrics
 
 
 def _rank_digests(model: torch.nn.Module, world: int) -> list[str]:

@@ -23,7 +23,7 @@ def projected_box(R: np.ndarray, t: np.ndarray, points: np.ndarray = POINTS) -> 
     return np.concatenate([lo, hi - lo])
 
 
-def fit(R, t, bbox, params=BoxFit(), points=POINTS, valid=None) -> np.ndarray:
+def fit(R, t, bbox, params=BoxFit(), points=POINTS, valid=None, amodal=None) -> np.ndarray:
     """One RoI through the batched function."""
     B = 1
     valid = np.ones(len(points), bool) if valid is None else valid
@@ -31,6 +31,7 @@ def fit(R, t, bbox, params=BoxFit(), points=POINTS, valid=None) -> np.ndarray:
         torch.tensor(R)[None], torch.tensor(t)[None], torch.tensor(K).expand(B, 3, 3),
         torch.tensor(bbox, dtype=torch.float64)[None], torch.tensor(SIZE, dtype=torch.float64)[None],
         torch.tensor(points)[None], torch.tensor(valid)[None], params,
+        None if amodal is None else torch.tensor(amodal, dtype=torch.float64)[None],
     )
     return out[0].numpy()
 
@@ -88,6 +89,33 @@ def test_an_occluded_side_is_not_taken_for_a_farther_object(pose):
     # the projection at the new depth still contains the visible box along x
     px, _, pw, _ = projected_box(R, t_occ)
     assert px <= x + 0.5 and px + pw >= x + 0.6 * w - 0.5
+
+
+def test_the_amodal_extensions_fit_the_projection_to_the_whole_box(pose):
+    """A box whose right 40 % is hidden, with the extension that gives back the whole box: the depth comes back
+    as from the unoccluded box, where the visible box alone leaves it too far."""
+    R, t_gt = pose
+    whole = projected_box(R, t_gt)
+    x, y, w, h = whole
+    visible = np.array([x, y, 0.6 * w, h])
+    t_est = t_gt * np.array([1.0, 1.0, 1.2])
+    t_whole = fit(R, t_est, visible, BoxFit(weight=1.0), amodal=[0.0, 0.0, 0.4 / 0.6, 0.0])
+    assert t_whole == pytest.approx(fit(R, t_est, whole, BoxFit(weight=1.0)), abs=1e-6)
+    assert abs(t_whole[2] - t_gt[2]) / t_gt[2] < 0.01
+    assert abs(fit(R, t_est, visible, BoxFit(weight=1.0))[2] - t_gt[2]) / t_gt[2] > 0.02
+    # zero (or negative) extensions are the visible box itself
+    assert fit(R, t_est, visible, amodal=[0.0, -0.2, 0.0, 0.0]) == pytest.approx(fit(R, t_est, visible), abs=1e-9)
+
+
+def test_the_whole_box_is_cut_to_the_image_and_the_border_read_from_the_visible_box(pose):
+    R, _ = pose
+    t_gt = np.array([-390.0, 0.0, 700.0])
+    x, y, w, h = projected_box(R, t_gt)
+    visible = np.array([0.0, y, x + w, 0.7 * h])  # cut by the left border, its bottom 30 % hidden
+    t_est = t_gt * np.array([1, 1, 1.2])
+    far_left = fit(R, t_est, visible, BoxFit(weight=1.0), amodal=[5.0, 0.0, 0.0, 0.3 / 0.7])
+    assert far_left == pytest.approx(fit(R, t_est, visible, BoxFit(weight=1.0), amodal=[0.0, 0.0, 0.0, 0.3 / 0.7]))
+    assert abs(far_left[2] - t_gt[2]) / t_gt[2] < 0.02  # the y axis, made whole, sets the depth
 
 
 def test_a_box_cut_by_the_border_on_both_axes_is_left_alone(pose):

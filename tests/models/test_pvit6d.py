@@ -29,6 +29,17 @@ def test_forward_shapes_and_gradients_reach_tokens(scca):
     assert model.scit.grad.abs().sum() > 0
 
 
+def test_the_amodal_head_gives_four_extensions_per_roi():
+    torch.manual_seed(0)
+    assert create_model("xxs", num_objects=2)(torch.randn(1, 3, 128, 128), torch.tensor([0])).amodal is None
+    model = create_model("xxs", num_objects=2, amodal_head=True)
+    out = model(torch.randn(3, 3, 128, 128), torch.tensor([0, 1, 1]))
+    assert out.amodal.shape == (3, 4)
+    out.amodal.sum().backward()
+    assert model.trans_embed.weight.grad.abs().sum() > 0
+    assert model.amodal_head[-1].weight.grad.abs().sum() > 0
+
+
 def test_class_token_changes_the_prediction():
     torch.manual_seed(0)
     model = create_model("xxs", num_objects=4).eval()

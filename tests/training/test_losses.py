@@ -114,3 +114,49 @@ def test_the_depth_loss_can_divide_its_weighted_sum_by_the_number_of_positives(l
     assert pc0["z"] == pytest.approx(p0["z"], rel=1e-6)
     with pytest.raises(ValueError, match="z_norm must be 'weights' or 'positives'"):
         LossConfig(z_norm="mean")
+
+
+def test_the_amodal_term_is_the_l1_error_of_the_extensions_over_positives(loss_and_batch, lmo_dir):
+    loss, batch = loss_and_batch
+    pos = batch["positive"]
+    base = _output(matrix_to_rotation_6d(batch["R_target"]), batch["gamma"].clone(), len(loss.objects))
+    total, parts, _ = loss(base, batch, INPUT_SIZE, "sizp", True)
+    assert "amodal" not in parts  # a network without the head
+    amodal = batch["amodal"] + 0.1  # 0.1 off on each side of every sample
+    amodal[~pos] = 5.0  # negatives carry no amodal loss
+    total_a, parts_a, _ = loss(base._replace(amodal=amodal), batch, INPUT_SIZE, "sizp", True)
+    assert parts_a["amodal"] == pytest.approx(0.4, abs=1e-5)
+    assert float(total_a - total) == pytest.approx(0.4, abs=1e-5)
+
+
+def test_the_amodal_targets_are_the_whole_box_past_the_visible_one(lmo_dir):
+    """Without augmentation, every sample's target is amodal_extension of its GT boxes; some LM-O instances are
+    hidden in part, so some targets are positive, and none are for the fully visible ones."""
+    from pvit6d.data.dataset import amodal_extension
+
+    objects = ObjectRegistry.from_models_dir(lmo_dir / "models", n_points=10)
+    data = RoiDataset([lmo_dir / "test"], objects, SampleConfig(input_size=INPUT_SIZE, augment=False), seed=0)
+    seen = 0
+    for i in range(0, len(data), 7):
+        inst = data.instances[i]
+        info = data.scenes[(inst.split, inst.scene_id)].gt_info[inst.im_id][inst.gt_index]
+        sample = data[i]
+        expected = amodal_extension(np.asarray(info.bbox_visib), np.asarray(info.bbox_obj), 640, 480)
+        np.testing.assert_allclose(sample["amodal"].numpy(), expected, atol=1e-6)
+        seen += expected.max() > 0.05
+        if info.visib_fract > 0.99:
+            assert expected.max() < 0.05
+    assert seen > 3
+
+
+def test_amodal_extension_reads_the_boxes_and_cuts_the_whole_box_to_the_image():
+    from pvit6d.data.dataset import AMODAL_MAX, amodal_extension
+
+    # visible 40 x 20 at (100, 50); whole box 10 px more on the left, 20 below
+    np.testing.assert_allclose(amodal_extension(np.array([100, 50, 40, 20]), np.array([90, 50, 50, 40]), 640, 480),
+                               [0.25, 0.0, 0.0, 1.0])
+    # a whole box past the image's left border counts only to the border
+    np.testing.assert_allclose(amodal_extension(np.array([10, 50, 40, 20]), np.array([-30, 50, 80, 20]), 640, 480),
+                               [0.25, 0.0, 0.0, 0.0])
+    assert amodal_extension(np.array([100, 50, 4, 4]), np.array([0, 0, 640, 480]), 640, 480).max() == AMODAL_MAX
+    assert not amodal_extension(np.array([-1, -1, -1, -1]), np.array([-1, -1, -1, -1]), 640, 480).any()

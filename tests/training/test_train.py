@@ -108,6 +108,23 @@ def test_init_checkpoint_starts_from_its_weights(mini_dataset, tmp_path):
     assert not all(torch.equal(a[k], c[k]) for k in a)  # without it, the run starts elsewhere
 
 
+def test_a_network_with_the_amodal_head_starts_from_a_checkpoint_without_it(mini_dataset, tmp_path):
+    """Every weight but the new head's comes from the checkpoint (lr 0 keeps them); the head trains from its
+    initialisation. The other way round (a checkpoint with the head for a network without) is refused."""
+    start = read_pointer(Path(train(_config(mini_dataset, tmp_path / "first", epochs=1))).parent, LATEST)
+    cfg = _config(mini_dataset, tmp_path / "amodal", epochs=1, lr=0.0, init_checkpoint=str(start), amodal_head=True)
+    end = read_pointer(Path(train(cfg)).parent, LATEST)
+    a, b = _weights(start), _weights(end)
+    assert {k for k in b if k not in a} and all(k.startswith("amodal_head.") for k in b if k not in a)
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    records = [json.loads(line) for line in (tmp_path / "amodal" / "log.jsonl").read_text().splitlines()]
+    assert all("train_amodal" in r and "val_amodal_l1" in r for r in records)
+    back = _config(mini_dataset, tmp_path / "back", epochs=1, init_checkpoint=str(end))
+    with pytest.raises(ValueError, match="amodal_head"):
+        train(back)
+
+
 @pytest.mark.parametrize("mismatch", ["network", "objects"])
 def test_init_checkpoint_of_another_model_is_refused(mini_dataset, tmp_path, mismatch):
     start = read_pointer(Path(train(_config(mini_dataset, tmp_path / "first", epochs=1))).parent, LATEST)
@@ -236,10 +253,12 @@ def _assert_each_stage_continues_the_one_before_or_its_start(stages: list[dict])
         continued = {"out_dir", "init_checkpoint", "data_epoch_offset"}  # every stage changes these
         # a stage may also change its schedule's length, how its crops are augmented, how its loss weighs
         # the samples, which of the pretrained stem trains and its training data (more images, or new renderings
-        # in place of old ones), never the network, the objects or the optimiser
+        # in place of old ones), and add the amodal head (the one change of the network that keeps every weight),
+        # never otherwise the network, the objects or the optimiser
         allowed = continued | {"epochs", "max_minutes", "max_steps", "augment", "loss", "train_dirs",
-                               "stem_lr_scale", "stem_frozen_stages"}
+                               "stem_lr_scale", "stem_frozen_stages", "amodal_head"}
         assert continued <= differing <= allowed, differing
+        assert after["amodal_head"] or not before["amodal_head"], "a stage may add the amodal head, not drop it"
         ran = before["epochs"]  # epochs the stage ran: all of them, or up to the one its max_steps cuts short
         if before["max_steps"]:
             ran = min(ran, math.ceil(before["max_steps"] / (before["epoch_size"] // before["batch_size"])))
