@@ -8,8 +8,9 @@ Pose (positive samples only, DESIGN.md section 4):
             visible box tells least about, count more (0: the plain mean). The weighted sum is divided
             by the weights' sum (z_norm = "weights": the hidden objects take weight from those in view)
             or by the number of positives (z_norm = "positives": those in view keep theirs).
-Amodal box (positive samples, networks with the amodal head only): L1 on the four extensions of the
-visible box to the object's whole box (data/dataset.py, amodal_extension), weighted by w_amodal.
+Amodal box (positive samples, networks with the amodal head only): L1 (or, amodal_loss "l2", squared
+error) on the four extensions of the visible box to the object's whole box (data/dataset.py,
+amodal_extension), summed over the sides, weighted by w_amodal.
 Confidence (all samples): the target of class i is GT-Score_i = c_scale(IoU_3D(GT, prediction)) for
 the true class of a positive sample and 0 otherwise (other classes, wrong-class and background
 false positives). The paper writes the loss as -sum_i GT_i log s_i; alone, that term is minimised by
@@ -46,6 +47,7 @@ class LossConfig:
     w_z: float = 1.0
     w_conf: float = 1.0
     w_amodal: float = 1.0
+    amodal_loss: str = "l1"  # "l1" (the median extension where the crop leaves it open) or "l2" (the mean)
     n_points: int = 500
     conf_iou_power: float = 1.0  # c_scale(IoU) = IoU ** power
     z_hidden_weight: float = 0.0  # extra depth-loss weight of a sample per hidden fraction (1 - visib_fract)
@@ -54,6 +56,8 @@ class LossConfig:
     def __post_init__(self) -> None:
         if not self.z_hidden_weight >= 0.0:
             raise ValueError(f"loss z_hidden_weight must be >= 0, got {self.z_hidden_weight}")
+        if self.amodal_loss not in ("l1", "l2"):
+            raise ValueError(f"loss amodal_loss must be 'l1' or 'l2', got {self.amodal_loss!r}")
         if self.z_norm not in ("weights", "positives"):
             raise ValueError(f"loss z_norm must be 'weights' or 'positives', got {self.z_norm!r}")
 
@@ -120,7 +124,9 @@ class PoseLoss(nn.Module):
         total = cfg.w_rot * l_rot + cfg.w_centroid * l_centroid + cfg.w_z * l_z + cfg.w_conf * l_conf
         named = [("rot", l_rot), ("centroid", l_centroid), ("z", l_z), ("conf", l_conf)]
         if out.amodal is not None:
-            l_amodal = ((out.amodal.float() - batch["amodal"]).abs().sum(-1) * pos).sum() / n_pos
+            err = out.amodal.float() - batch["amodal"]
+            err = err.abs() if cfg.amodal_loss == "l1" else err.square()
+            l_amodal = (err.sum(-1) * pos).sum() / n_pos
             total = total + cfg.w_amodal * l_amodal
             named.append(("amodal", l_amodal))
         parts = {k: float(v.detach()) for k, v in [("loss", total), *named]}

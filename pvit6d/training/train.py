@@ -123,19 +123,24 @@ def build_datasets(cfg: TrainConfig, registry: ObjectRegistry, pre: Preprocessin
 STEM_PREFIX = "backbone.patch_embed.cnn."  # a hybrid variant's pretrained CNN stem
 
 
-def param_groups(model: torch.nn.Module, weight_decay: float, lr: float, stem_lr_scale: float = 1.0
-                 ) -> list[dict[str, Any]]:
+def param_groups(model: torch.nn.Module, weight_decay: float, lr: float, stem_lr_scale: float = 1.0,
+                 amodal_lr_scale: float = 1.0) -> list[dict[str, Any]]:
     """No weight decay on biases, norms, embeddings, tokens and relative positions; a pretrained CNN stem's
-    parameters at lr * stem_lr_scale (frozen ones, without requires_grad, are left out)."""
-    groups: dict[tuple[bool, bool], list[torch.nn.Parameter]] = {}
+    parameters at lr * stem_lr_scale (frozen ones, without requires_grad, are left out), the amodal head's at
+    lr * amodal_lr_scale (in groups of its own only where that is not 1)."""
+    groups: dict[tuple[str, bool], list[torch.nn.Parameter]] = {}
+    scales = {"amodal": amodal_lr_scale, "rest": 1.0, "stem": stem_lr_scale}
     for name, p in model.named_parameters():
         if not p.requires_grad:
             continue
         skip = (p.ndim <= 1 or name.startswith(("rot_embed.", "trans_embed.")) or name == "scit"
                 or name.endswith(("rel_pos_h", "rel_pos_w")))
-        groups.setdefault((name.startswith(STEM_PREFIX), skip), []).append(p)
-    return [{"params": params, "weight_decay": 0.0 if skip else weight_decay, "lr": lr * (stem_lr_scale if stem else 1)}
-            for (stem, skip), params in sorted(groups.items())]
+        part = ("stem" if name.startswith(STEM_PREFIX) else
+                "amodal" if name.startswith("amodal_head.") and amodal_lr_scale != 1.0 else "rest")
+        groups.setdefault((part, skip), []).append(p)
+    order = {"rest": 0, "stem": 1, "amodal": 2}  # the groups of older checkpoints (rest, stem) keep their places
+    return [{"params": params, "weight_decay": 0.0 if skip else weight_decay, "lr": lr * scales[part]}
+            for (part, skip), params in sorted(groups.items(), key=lambda kv: (order[kv[0][0]], kv[0][1]))]
 
 
 def prepare_stem(model: PViT6D, cfg: TrainConfig, new_run: bool) -> None:
@@ -370,7 +375,8 @@ def train(cfg: TrainConfig) -> Path:
     steps_per_epoch = max(1, len(epoch_indices(len(train_set), 0, cfg, 0, world)) // local_batch)
     total_steps = steps_per_epoch * cfg.epochs
     warmup_steps = max(1, int(cfg.warmup_epochs * steps_per_epoch))
-    optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay, cfg.lr, cfg.stem_lr_scale), lr=cfg.lr)
+    optimizer = torch.optim.AdamW(param_groups(model, cfg.weight_decay, cfg.lr, cfg.stem_lr_scale, cfg.amodal_lr_scale),
+                                  lr=cfg.lr)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda s: lr_factor(s, warmup_steps, total_steps))
 
     state = {"epoch": 0, "step": 0, "best_metric": -1.0, "best_epoch": -1, "bad_epochs": 0, "history": []}

@@ -127,6 +127,12 @@ def test_the_amodal_term_is_the_l1_error_of_the_extensions_over_positives(loss_a
     total_a, parts_a, _ = loss(base._replace(amodal=amodal), batch, INPUT_SIZE, "sizp", True)
     assert parts_a["amodal"] == pytest.approx(0.4, abs=1e-5)
     assert float(total_a - total) == pytest.approx(0.4, abs=1e-5)
+    l2 = PoseLoss(loss.objects, LossConfig(n_points=64, amodal_loss="l2", w_amodal=2.0))
+    total_2, parts_2, _ = l2(base._replace(amodal=amodal), batch, INPUT_SIZE, "sizp", True)
+    assert parts_2["amodal"] == pytest.approx(0.04, abs=1e-6)  # four sides, 0.1 ** 2 each
+    assert float(total_2 - total) == pytest.approx(0.08, abs=1e-5)
+    with pytest.raises(ValueError, match="amodal_loss"):
+        LossConfig(amodal_loss="huber")
 
 
 def test_the_amodal_targets_are_the_whole_box_past_the_visible_one(lmo_dir):
@@ -160,3 +166,19 @@ def test_amodal_extension_reads_the_boxes_and_cuts_the_whole_box_to_the_image():
                                [0.25, 0.0, 0.0, 0.0])
     assert amodal_extension(np.array([100, 50, 4, 4]), np.array([0, 0, 640, 480]), 640, 480).max() == AMODAL_MAX
     assert not amodal_extension(np.array([-1, -1, -1, -1]), np.array([-1, -1, -1, -1]), 640, 480).any()
+
+
+def test_the_amodal_head_trains_at_its_own_lr_only_where_its_scale_is_not_one():
+    from pvit6d.models.pvit6d import create_model
+    from pvit6d.training.train import param_groups
+
+    model = create_model("xxs", num_objects=2, amodal_head=True)
+    head = {id(p) for p in model.amodal_head.parameters()}
+    same = param_groups(model, 1e-4, 1e-3)
+    assert len(same) == len(param_groups(create_model("xxs", num_objects=2), 1e-4, 1e-3))  # no groups of its own
+    scaled = param_groups(model, 1e-4, 1e-3, amodal_lr_scale=4.0)
+    lrs = {id(p): g["lr"] for g in scaled for p in g["params"]}
+    assert lrs.keys() == {id(p) for p in model.parameters()}
+    assert all(lrs[i] == pytest.approx(4e-3) for i in head)
+    assert all(lr == pytest.approx(1e-3) for i, lr in lrs.items() if i not in head)
+    assert [g["lr"] for g in scaled[:len(same)]] == [g["lr"] for g in same]  # the others keep their places

@@ -284,7 +284,7 @@ def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before_o
 def test_each_side_run_starts_where_one_chain_stage_starts_and_differs_from_it_only_in_its_recipe():
     """stageN_*.toml are the controls and variants run beside stage N: the same start, data and schedule, so their
     figures compare with that stage's; only the out_dir, the time budget, the loss, the augmentation, the learning
-    rate and which of the stem trains may differ."""
+    rates and which of the stem trains may differ."""
     configs = REPO / "pvit6d" / "configs"
     sides = sorted(configs.glob("stage*_*.toml"))
     assert len(sides) >= 4
@@ -295,5 +295,5 @@ def test_each_side_run_starts_where_one_chain_stage_starts_and_differs_from_it_o
         differing = {k for k in side if side[k] != beside[k]}
         assert "out_dir" in differing, path.name
         assert differing <= {"out_dir", "max_minutes", "loss", "augment", "lr", "stem_lr_scale",
-                             "stem_frozen_stages"}, (
+                             "stem_frozen_stages", "amodal_lr_scale"}, (
             path.name, differing)
