@@ -46,6 +46,7 @@ class TrainConfig:
     abs_pos: bool = False  # learned absolute position embedding of the patch tokens (from scratch)
     amodal_head: bool = False  # a head that predicts the whole box from the visible one (for the box fit)
     amodal_lr_scale: float = 1.0  # that head's lr is lr * amodal_lr_scale
+    amodal_head_only: bool = False  # train that head alone: every other weight stays the init_checkpoint's
     init_weights: str = ""  # optional local MViTv2 ImageNet checkpoint (timm or facebookresearch layout)
     init_checkpoint: str = ""  # optional PViT-6D checkpoint folder to fine-tune from (same network, same objects)
     # Hybrid variants (a pretrained CNN stem, e.g. "lite0"): a new run starts the stem from the ImageNet weights

@@ -353,6 +353,9 @@ def train(cfg: TrainConfig) -> Path:
         raise ValueError("give init_checkpoint (a PViT-6D checkpoint) or init_weights (MViTv2 ImageNet), not both")
     if cfg.data_epoch_offset < 0:
         raise ValueError(f"data_epoch_offset must be >= 0, got {cfg.data_epoch_offset}")
+    if cfg.amodal_head_only and not (cfg.amodal_head and cfg.init_checkpoint):
+        raise ValueError("amodal_head_only trains the amodal head alone on a trained network: it needs "
+                         "amodal_head = true and an init_checkpoint")
     rank, world, device = setup_distributed()
     out_dir = Path(cfg.out_dir)
     torch.manual_seed(cfg.seed)
@@ -367,6 +370,12 @@ def train(cfg: TrainConfig) -> Path:
         elif cfg.init_weights:
             load_init_weights(model, cfg.init_weights)
     prepare_stem(model, cfg, new_run=latest is None)
+    if cfg.amodal_head_only:  # every other weight stays the init_checkpoint's (the stem's BatchNorms run in eval)
+        embed = model.backbone.patch_embed
+        if hasattr(embed, "freeze_stages"):
+            embed.freeze_stages(len(embed.cnn.blocks))
+        for name, p in model.named_parameters():
+            p.requires_grad_(name.startswith("amodal_head."))
     pre = Preprocessing.for_model(mcfg)
     train_set, val_set = build_datasets(cfg, registry, pre)
     loss_fn = PoseLoss(registry, cfg.loss).to(device)

@@ -123,6 +123,15 @@ def test_a_network_with_the_amodal_head_starts_from_a_checkpoint_without_it(mini
     back = _config(mini_dataset, tmp_path / "back", epochs=1, init_checkpoint=str(end))
     with pytest.raises(ValueError, match="amodal_head"):
         train(back)
+    # amodal_head_only: at a real lr the head moves and nothing else does (nor the stem's BatchNorm statistics)
+    only = _config(mini_dataset, tmp_path / "only", epochs=1, init_checkpoint=str(start), amodal_head=True,
+                   amodal_head_only=True)
+    c = _weights(read_pointer(Path(train(only)).parent, LATEST))
+    for k in a:
+        assert torch.equal(a[k], c[k]), k
+    assert any(not torch.equal(b[k], c[k]) for k in b if k.startswith("amodal_head."))
+    with pytest.raises(ValueError, match="amodal_head_only"):
+        train(_config(mini_dataset, tmp_path / "alone", epochs=1, amodal_head=True, amodal_head_only=True))
 
 
 @pytest.mark.parametrize("mismatch", ["network", "objects"])
@@ -284,7 +293,7 @@ def test_the_shipped_configs_load_and_each_stage_only_continues_the_one_before_o
 def test_each_side_run_starts_where_one_chain_stage_starts_and_differs_from_it_only_in_its_recipe():
     """stageN_*.toml are the controls and variants run beside stage N: the same start, data and schedule, so their
     figures compare with that stage's; only the out_dir, the time budget, the loss, the augmentation, the learning
-    rates and which of the stem trains may differ."""
+    rates and which of the network trains may differ."""
     configs = REPO / "pvit6d" / "configs"
     sides = sorted(configs.glob("stage*_*.toml"))
     assert len(sides) >= 4
@@ -295,5 +304,5 @@ def test_each_side_run_starts_where_one_chain_stage_starts_and_differs_from_it_o
         differing = {k for k in side if side[k] != beside[k]}
         assert "out_dir" in differing, path.name
         assert differing <= {"out_dir", "max_minutes", "loss", "augment", "lr", "stem_lr_scale",
-                             "stem_frozen_stages", "amodal_lr_scale"}, (
+                             "stem_frozen_stages", "amodal_lr_scale", "amodal_head_only"}, (
             path.name, differing)
