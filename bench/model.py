@@ -193,7 +193,7 @@ def training_row(variant: str, size: int, precision: str, args: argparse.Namespa
         opt.zero_grad(set_to_none=True)
         with torch.autocast(device.type, dtype=torch.bfloat16, enabled=precision == "bf16"):
             out = fn(images)
-        loss = sum(o.float().square().mean() for o in (out if isinstance(out, tuple) else (out,)))
+        loss = sum(o.float().square().mean() for o in (out if isinstance(out, tuple) else (out,)) if o is not None)
         loss.backward()
         opt.step()
 

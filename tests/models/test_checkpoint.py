@@ -17,9 +17,10 @@ def registry(tmp_path):
     return ObjectRegistry.from_models_dir(tmp_path / "models")
 
 
-def test_round_trip_gives_identical_outputs(tmp_path, registry):
+@pytest.mark.parametrize("amodal_head", [False, True])
+def test_round_trip_gives_identical_outputs(tmp_path, registry, amodal_head):
     torch.manual_seed(0)
-    model = create_model("xxs", len(registry), scca="conv-q").eval()
+    model = create_model("xxs", len(registry), scca="conv-q", amodal_head=amodal_head).eval()
     folder = save_checkpoint(tmp_path / "ckpt", model, registry.to_metadata(), extra={"name": "unit"})
     assert sorted(p.name for p in folder.iterdir()) == ["model.json", "model.safetensors"]
     ckpt = load_checkpoint(folder)
@@ -31,7 +32,7 @@ def test_round_trip_gives_identical_outputs(tmp_path, registry):
     idx = torch.tensor([0, 1])
     with torch.inference_mode():
         for a, b in zip(model(x, idx), ckpt.model(x, idx), strict=True):
-            assert torch.equal(a, b)
+            assert (a is None and b is None) or torch.equal(a, b)
     assert load_checkpoint(folder / "model.json").config == model.config
 
 

@@ -48,7 +48,7 @@ def test_the_average_of_copies_is_the_model_itself(tmp_path, registry):
     x, idx = torch.randn(2, 3, 128, 128), torch.tensor([0, 1])
     with torch.inference_mode():
         for p, q in zip(model(x, idx), avg(x, idx), strict=True):
-            assert torch.equal(p, q)
+            assert (p is None and q is None) or torch.equal(p, q)
 
 
 def test_integer_buffers_come_from_the_first_checkpoint():
