@@ -144,8 +144,8 @@ def param_groups(model: torch.nn.Module, weight_decay: float, lr: float, stem_lr
 
 
 def prepare_stem(model: PViT6D, cfg: TrainConfig, new_run: bool) -> None:
-    """A hybrid variant's CNN stem: ImageNet weights for a new run (all or nothing), frozen at stem_lr_scale 0,
-    else frozen up to its stem_frozen_stages-th block stage."""
+    """A hybrid variant's CNN stem: ImageNet weights for a new run (all or nothing), frozen at stem_lr_scale 0
+    (or where only the amodal head trains), else frozen up to its stem_frozen_stages-th block stage."""
     from pvit6d.models.cnn_stem import CnnPatchEmbed, load_pretrained_stem
 
     embed = model.backbone.patch_embed
@@ -160,7 +160,7 @@ def prepare_stem(model: PViT6D, cfg: TrainConfig, new_run: bool) -> None:
                          f"got {cfg.stem_frozen_stages}")
     if new_run and cfg.pretrained_stem and not cfg.init_checkpoint:
         load_pretrained_stem(embed.cnn)
-    embed.freeze_stages(n if cfg.stem_lr_scale == 0 else cfg.stem_frozen_stages)
+    embed.freeze_stages(n if cfg.stem_lr_scale == 0 or cfg.amodal_head_only else cfg.stem_frozen_stages)
 
 
 def lr_factor(step: int, warmup_steps: int, total_steps: int) -> float:
@@ -302,8 +302,9 @@ def validate(model: PViT6D, loss_fn: PoseLoss, loader: DataLoader, registry: Obj
             sums[2] += float(err < RECALL_DIAMETER_FRACTION * obj.diameter)
             sums[3] += 1
             sums[4] += float(extra["iou"][b])
-            if out.amodal is not None:
-                sums[5] += float((out.amodal[b].float().cpu() - batch["amodal"][b].cpu()).abs().mean())
+        if out.amodal is not None:  # mean over the sides, summed over the positives
+            amodal_err = (out.amodal.float() - batch["amodal"]).abs().mean(-1)
+            sums[5] += float(amodal_err[batch["positive"]].sum())
     if world > 1:
         dist.all_reduce(sums)
     model.train()
@@ -371,9 +372,6 @@ def train(cfg: TrainConfig) -> Path:
             load_init_weights(model, cfg.init_weights)
     prepare_stem(model, cfg, new_run=latest is None)
     if cfg.amodal_head_only:  # every other weight stays the init_checkpoint's (the stem's BatchNorms run in eval)
-        embed = model.backbone.patch_embed
-        if hasattr(embed, "freeze_stages"):
-            embed.freeze_stages(len(embed.cnn.blocks))
         for name, p in model.named_parameters():
             p.requires_grad_(name.startswith("amodal_head."))
     pre = Preprocessing.for_model(mcfg)
